@@ -1,0 +1,22 @@
+"""jaxcal: calibrate tri-axial magnetometers and accelerometers, and turn them into an
+electronic compass.
+
+The sensor error model lives in `jaxcal.model`; every engine imports it. JAX runs in
+float64 (`jax_enable_x64` is switched on when jaxcal is imported).
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from . import model as model
+from .heading import attitude as attitude
+from .heading import parse_axes as parse_axes
+from .io import InputError as InputError
+from .io import load_calibration as load_calibration
+from .io import read_positions as read_positions
+from .model import Params as Params
+from .simulator import simulate as simulate
+
+try:
+    __version__ = version("jaxcal")
+except PackageNotFoundError:  # running from a source tree that was not installed
+    __version__ = "0.0.0+unknown"

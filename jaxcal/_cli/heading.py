@@ -1,0 +1,68 @@
+HELP = "pitch, roll and tilt-compensated heading of acc_* and mag_* readings"
+DESCRIPTION = """Compute pitch_deg, roll_deg, heading_deg for each row (or each position) of a CSV file
+with acc_x,acc_y,acc_z (mg) and mag_x,mag_y,mag_z (mG) columns. Body frame x forward, y right,
+z down; heading clockwise from north in [0, 360); pitch positive nose-up; roll positive right
+side down; declination positive east is added."""
+
+
+def add_arguments(p):
+    p.add_argument("file", metavar="FILE.csv")
+    p.add_argument("--acc-cal", metavar="A.json", help="accelerometer calibration JSON")
+    p.add_argument("--mag-cal", metavar="M.json", help="magnetometer calibration JSON")
+    p.add_argument("--uncalibrated", action="store_true", help="use the raw readings (no calibration)")
+    p.add_argument("--declination", type=float, default=None, metavar="DEG", help="magnetic declination, positive east (default 0)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--axes", default=None, help="sensor-to-body axis mapping such as +X+Y+Z or -Y+X+Z")
+    g.add_argument("--convention", choices=("ned", "paper"), default="ned",
+                   help="ned: vector form (default); paper: eqs. 2-3 and corrected eq. 4 (sensor x left, y forward, z down)")
+    p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
+    p.add_argument("--out", metavar="OUT.csv", help="output file (default: standard output)")
+
+
+def load_sensor_cal(path, sensor):
+    """Parameters of a calibration JSON, checked to be for `sensor`."""
+    from .. import model
+    from ..io import SENSOR_UNITS, InputError, load_calibration
+
+    rec = load_calibration(path)
+    if rec["sensor"] not in (None, sensor):
+        raise InputError(f"{path}: is a calibration of sensor {rec['sensor']!r}, but it was given for {sensor}")
+    if rec["units"] not in (None, SENSOR_UNITS[sensor]):
+        raise InputError(f"{path}: is in {rec['units']}, but {sensor}_* columns are in {SENSOR_UNITS[sensor]}")
+    return model.from_dict(rec["params"])
+
+
+def run(args):
+    import sys
+    import warnings
+
+    import numpy as np
+
+    from .. import model
+    from ..heading import attitude
+    from ..io import InputError, read_pairs, write_csv
+
+    if args.uncalibrated and (args.acc_cal or args.mag_cal):
+        raise InputError("give --uncalibrated or calibration files, not both")
+    if not args.uncalibrated and not (args.acc_cal and args.mag_cal):
+        if not (args.acc_cal or args.mag_cal):
+            raise InputError("give --acc-cal A.json and --mag-cal M.json, or --uncalibrated for raw readings")
+        which = "accelerometer" if not args.acc_cal else "magnetometer"
+        print(f"jaxcal heading: warning: no {which} calibration given; its raw readings are used", file=sys.stderr)
+    acc, mag, ids, dropped = read_pairs(args.file, drop_invalid=args.drop_invalid)
+    if dropped:
+        print(f"jaxcal heading: {dropped} invalid row(s) left out (NaN rows, or out of their position means)", file=sys.stderr)
+    if args.acc_cal:
+        acc = np.asarray(model.apply(load_sensor_cal(args.acc_cal, "acc"), acc))
+    if args.mag_cal:
+        mag = np.asarray(model.apply(load_sensor_cal(args.mag_cal, "mag"), mag))
+    conv = args.convention if args.axes is None else "ned"
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pitch, roll, psi = attitude(acc, mag, axes=args.axes, convention=conv, declination_deg=args.declination or 0.0)
+    for w in caught:
+        print(f"jaxcal heading: warning: {w.message}", file=sys.stderr)
+    cols = {"position": ids} if ids is not None else {}
+    cols.update({"pitch_deg": pitch, "roll_deg": roll, "heading_deg": psi})
+    write_csv(args.out or sys.stdout, cols)
+    return 0

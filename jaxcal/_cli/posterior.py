@@ -1,0 +1,10 @@
+HELP = "posterior (not there yet)"
+
+
+def add_arguments(p):
+    pass
+
+
+def run(args):
+    print("jaxcal posterior: not there yet")
+    return 0

@@ -1,0 +1,289 @@
+"""Files: position/sample CSV files and the calibration JSON.
+
+Positions CSV: a header row, then either `x,y,z` (one sensor, any units) or the recorder's
+columns `acc_x,acc_y,acc_z` (mg) and/or `mag_x,mag_y,mag_z` (mG); other columns are ignored.
+An optional `position` column groups rows: rows with the same value are averaged into one
+position. An optional `unit` column names the unit of each row (batch files).
+
+Every problem is reported as an `InputError` that says what is wrong and what to do.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+
+import numpy as np
+
+from .model import PARAM_KEYS
+
+SENSOR_UNITS = {"acc": "mg", "mag": "mG"}
+MIN_POSITIONS = 9
+
+CALIBRATION_FORMAT = "jaxcal.calibration"
+CALIBRATION_VERSION = 1
+CALIBRATION_KEYS = (
+    "format", "version", "sensor", "units", "reference", "method", "params",
+    "sigma_before", "sigma_after", "rmse_before", "rmse_after", "converged", "iterations", "n_positions",
+)
+
+
+class InputError(ValueError):
+    """Bad input: the message says what is wrong and what to do. The CLI prints it on one
+    line and exits with code 2."""
+
+
+@dataclasses.dataclass
+class Table:
+    """A CSV file read as columns of strings; `line[i]` is the file line of row i."""
+
+    path: str
+    header: list[str]
+    rows: list[list[str]]
+    line: np.ndarray
+
+    def has(self, *names) -> bool:
+        return all(n in self.header for n in names)
+
+    def text(self, name) -> np.ndarray:
+        i = self.header.index(name)
+        return np.array([r[i] for r in self.rows], dtype=object)
+
+    def numeric(self, names) -> np.ndarray:
+        """Columns `names` as an (n, k) float array; names the first non-numeric cell."""
+        out = np.empty((len(self.rows), len(names)))
+        for j, name in enumerate(names):
+            i = self.header.index(name)
+            cells = [r[i] for r in self.rows]
+            try:
+                out[:, j] = np.array(cells, dtype=float)
+            except ValueError:
+                for k, c in enumerate(cells):
+                    try:
+                        float(c)
+                    except ValueError:
+                        raise InputError(
+                            f"{self.path}: line {self.line[k]}, column {name!r}: {c!r} is not a number"
+                        ) from None
+        return out
+
+
+def read_table(path) -> Table:
+    """Read a CSV file with a header row; checks that every row has as many cells as the header."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    try:
+        with open(path, newline="") as f:
+            reader = csv.reader(f)
+            header = next(reader, None)
+            rows, lines = [], []
+            for row in reader:
+                if not row or all(not c.strip() for c in row):
+                    continue
+                if len(row) != len(header):
+                    raise InputError(
+                        f"{path}: line {reader.line_num} has {len(row)} cells but the header has "
+                        f"{len(header)}; fix or remove that line"
+                    )
+                rows.append([c.strip() for c in row])
+                lines.append(reader.line_num)
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a text CSV file") from None
+    if header is None:
+        raise InputError(f"{path}: the file is empty; expected a header row such as x,y,z")
+    header = [h.strip() for h in header]
+    if not rows:
+        raise InputError(f"{path}: the file has a header but no data rows")
+    return Table(path, header, rows, np.array(lines))
+
+
+def sensor_columns(table: Table, sensor: str | None) -> tuple[list[str], str | None, str | None]:
+    """The three columns to calibrate, the sensor and its units, from the header and `--sensor`."""
+    has_xyz = table.has("x", "y", "z")
+    present = [s for s in ("acc", "mag") if table.has(f"{s}_x", f"{s}_y", f"{s}_z")]
+    if sensor is None:
+        if has_xyz:
+            return ["x", "y", "z"], None, None
+        if len(present) == 1:
+            s = present[0]
+            return [f"{s}_x", f"{s}_y", f"{s}_z"], s, SENSOR_UNITS[s]
+        if len(present) == 2:
+            raise InputError(f"{table.path}: has both acc_* and mag_* columns; say which with --sensor acc or --sensor mag")
+        raise InputError(
+            f"{table.path}: no x,y,z or acc_x,acc_y,acc_z or mag_x,mag_y,mag_z columns "
+            f"(header: {','.join(table.header)})"
+        )
+    if sensor not in SENSOR_UNITS:
+        raise InputError(f"unknown sensor {sensor!r}; choose acc or mag")
+    if sensor in present:
+        return [f"{sensor}_x", f"{sensor}_y", f"{sensor}_z"], sensor, SENSOR_UNITS[sensor]
+    if has_xyz:
+        return ["x", "y", "z"], sensor, SENSOR_UNITS[sensor]
+    missing = [c for c in (f"{sensor}_x", f"{sensor}_y", f"{sensor}_z") if c not in table.header]
+    raise InputError(f"{table.path}: --sensor {sensor} needs columns {', '.join(missing)} (header: {','.join(table.header)})")
+
+
+def valid_rows(table: Table, values: np.ndarray, drop_invalid: bool) -> tuple[np.ndarray, int]:
+    """Boolean mask of rows whose values are all finite; raises on the first bad row unless
+    `drop_invalid`."""
+    ok = np.all(np.isfinite(values), axis=1)
+    if not ok.all() and not drop_invalid:
+        bad = np.flatnonzero(~ok)
+        raise InputError(
+            f"{table.path}: line {table.line[bad[0]]} has a NaN or infinite value "
+            f"({bad.size} such row(s)); fix them or pass --drop-invalid to skip them"
+        )
+    return ok, int((~ok).sum())
+
+
+def group_mean(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Average the rows of `values` that share a key; keys in order of first appearance.
+    Returns (unique keys, means, counts)."""
+    uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    idx = rank[inv.reshape(-1)]
+    counts = np.bincount(idx, minlength=order.size)
+    sums = np.zeros((order.size, values.shape[1]))
+    np.add.at(sums, idx, values)
+    return uniq[order], sums / counts[:, None], counts
+
+
+@dataclasses.dataclass
+class Positions:
+    """Static positions of one sensor: `xyz` (m, 3) and what the file said about them."""
+
+    xyz: np.ndarray
+    sensor: str | None
+    units: str | None
+    position_ids: np.ndarray
+    samples_per_position: np.ndarray
+    dropped: int
+    path: str
+
+
+def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = False,
+                   min_positions: int = MIN_POSITIONS) -> Positions:
+    """Read one sensor's static positions (rows with one `position` value are averaged)."""
+    table = read_table(path)
+    cols, sensor, units = sensor_columns(table, sensor)
+    values = table.numeric(cols)
+    keys = table.numeric(["position"])[:, 0] if table.has("position") else None
+    ok, dropped = valid_rows(table, values, drop_invalid)
+    values = values[ok]
+    if keys is not None:
+        ids, xyz, counts = group_mean(keys[ok], values)
+    else:
+        ids, xyz, counts = np.arange(len(values)), values, np.ones(len(values), dtype=int)
+    if len(xyz) < min_positions:
+        raise InputError(
+            f"{table.path}: {len(xyz)} position(s) after reading"
+            + (f" ({dropped} invalid row(s) dropped)" if dropped else "")
+            + f"; the nine-parameter model needs at least {min_positions} (the paper uses 21 to 36)"
+        )
+    return Positions(xyz, sensor, units, ids, counts, dropped, table.path)
+
+
+def read_pairs(path, *, drop_invalid: bool = False):
+    """Read `acc_*` and `mag_*` columns for heading: (acc, mag, position ids or None, n invalid).
+
+    Rows with one `position` value are averaged into one (invalid rows are left out of the
+    means with `drop_invalid`). Without a `position` column every row is kept, so output rows
+    line up with input rows; with `drop_invalid` an invalid row stays NaN."""
+    table = read_table(path)
+    need = [f"{s}_{a}" for s in ("acc", "mag") for a in "xyz"]
+    missing = [c for c in need if c not in table.header]
+    if missing:
+        raise InputError(f"{table.path}: heading needs columns {', '.join(missing)} (header: {','.join(table.header)})")
+    values = table.numeric(need)
+    ok, invalid = valid_rows(table, values, drop_invalid)
+    ids = None
+    if table.has("position"):
+        if not ok.any():
+            raise InputError(f"{table.path}: no valid rows left")
+        ids, values, _ = group_mean(table.numeric(["position"])[ok, 0], values[ok])
+    else:
+        values[~ok] = np.nan
+    return values[:, :3], values[:, 3:], ids, invalid
+
+
+def write_csv(path, columns: dict[str, np.ndarray]) -> None:
+    """Write equal-length columns to a CSV file (a path or an open text file) with a header
+    row; floats are written so that they read back exactly."""
+    names = list(columns)
+    cols = [np.asarray(columns[n]).tolist() for n in names]
+    if hasattr(path, "write"):
+        _write_rows(path, names, cols)
+        return
+    with open(path, "w", newline="") as f:
+        _write_rows(f, names, cols)
+
+
+def _write_rows(f, names, cols):
+    w = csv.writer(f)
+    w.writerow(names)
+    w.writerows(zip(*cols))
+
+
+# --- calibration JSON --------------------------------------------------------------------
+
+def _finite_or_none(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def calibration_record(*, sensor, units, reference, method, params: dict, sigma_before, sigma_after,
+                       rmse_before, rmse_after, converged, iterations, n_positions, **extra) -> dict:
+    """The calibration JSON object (the contract keys first, then any `extra` keys)."""
+    rec = {
+        "format": CALIBRATION_FORMAT, "version": CALIBRATION_VERSION,
+        "sensor": sensor, "units": units, "reference": float(reference), "method": method,
+        "params": {k: float(params[k]) for k in PARAM_KEYS},
+        "sigma_before": _finite_or_none(sigma_before), "sigma_after": _finite_or_none(sigma_after),
+        "rmse_before": _finite_or_none(rmse_before), "rmse_after": _finite_or_none(rmse_after),
+        "converged": bool(converged), "iterations": int(iterations), "n_positions": int(n_positions),
+    }
+    rec.update(extra)
+    return rec
+
+
+def save_json(path, obj) -> None:
+    with open(path, "w") as f:
+        json.dump(obj, f, indent=2, allow_nan=False)
+        f.write("\n")
+
+
+def load_calibration(path) -> dict:
+    """Load a calibration JSON and check its format, version and every contract key."""
+    path = os.fspath(path)
+    try:
+        with open(path) as f:
+            rec = json.load(f)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except json.JSONDecodeError as e:
+        raise InputError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(rec, dict):
+        raise InputError(f"{path}: expected a JSON object")
+    if rec.get("format") != CALIBRATION_FORMAT:
+        raise InputError(f"{path}: format is {rec.get('format')!r}, expected {CALIBRATION_FORMAT!r}")
+    if rec.get("version") != CALIBRATION_VERSION:
+        raise InputError(f"{path}: version {rec.get('version')!r} is not supported (this jaxcal reads version {CALIBRATION_VERSION})")
+    missing = [k for k in CALIBRATION_KEYS if k not in rec]
+    if missing:
+        raise InputError(f"{path}: missing key(s) {', '.join(missing)}")
+    params = rec["params"]
+    if not isinstance(params, dict):
+        raise InputError(f"{path}: 'params' must be an object")
+    missing = [k for k in PARAM_KEYS if k not in params]
+    if missing:
+        raise InputError(f"{path}: params lack {', '.join(missing)}")
+    bad = [k for k in PARAM_KEYS if not isinstance(params[k], (int, float)) or not math.isfinite(params[k])]
+    if bad:
+        raise InputError(f"{path}: params {', '.join(bad)} must be finite numbers")
+    return rec

@@ -1,0 +1,162 @@
+"""The sensor error model (SEM) of Šipoš, Roháč & Nováček (2012), eq. 5, and σ (eq. 7).
+
+This is the one place where the model lives. Every engine (Thin-Shell, the optimistix
+solvers, the ellipsoid baseline, the emcee posterior, the batch engine) imports these
+functions; none re-derives them.
+
+    y_p = T · SF · (y_m − b),   T = [[1, 0, 0], [α_yx, 1, 0], [α_zx, α_zy, 1]],
+    SF = diag(sf_x, sf_y, sf_z)
+
+`y_m` is the raw reading (sensor frame, any units), `y_p` the compensated vector in the
+orthogonal platform frame, in the same units. The angles are small angles in **radians**
+inside `Params`; the JSON form carries them in degrees.
+
+All functions are pure JAX and take the parameters of one unit, batched over positions
+(any leading axes of `y`); `jax.vmap` them over units (a `Params` whose leaves carry a
+leading unit axis). Calibration work needs float64:
+importing `jaxcal` switches on `jax_enable_x64`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _config  # noqa: F401  (float64 for all calibration work)
+
+#: The nine parameter names of the calibration JSON, in the order of `to_vector`.
+PARAM_KEYS = (
+    "alpha_yx_deg",
+    "alpha_zx_deg",
+    "alpha_zy_deg",
+    "sf_x",
+    "sf_y",
+    "sf_z",
+    "b_x",
+    "b_y",
+    "b_z",
+)
+
+
+class Params(eqx.Module):
+    """The nine SEM parameters: three non-orthogonality angles (radians), three scale
+    factors and three biases (input units). A pytree: jit, vmap and grad see through it."""
+
+    alpha_yx: Float[Array, "..."]
+    alpha_zx: Float[Array, "..."]
+    alpha_zy: Float[Array, "..."]
+    sf: Float[Array, "... 3"]
+    bias: Float[Array, "... 3"]
+
+    def __init__(self, alpha_yx, alpha_zx, alpha_zy, sf, bias):
+        self.alpha_yx = jnp.asarray(alpha_yx, dtype=float)
+        self.alpha_zx = jnp.asarray(alpha_zx, dtype=float)
+        self.alpha_zy = jnp.asarray(alpha_zy, dtype=float)
+        self.sf = jnp.asarray(sf, dtype=float)
+        self.bias = jnp.asarray(bias, dtype=float)
+
+    @classmethod
+    def identity(cls) -> "Params":
+        """No correction: zero angles, unit scale factors, zero biases."""
+        return cls(0.0, 0.0, 0.0, jnp.ones(3), jnp.zeros(3))
+
+
+def to_vector(params: Params) -> Float[Array, "... 9"]:
+    """Flatten to `[α_yx, α_zx, α_zy, sf_x, sf_y, sf_z, b_x, b_y, b_z]` (angles in radians)."""
+    angles = jnp.stack([params.alpha_yx, params.alpha_zx, params.alpha_zy], axis=-1)
+    return jnp.concatenate([angles, params.sf, params.bias], axis=-1)
+
+
+def from_vector(v: Float[Array, "... 9"]) -> Params:
+    """Inverse of `to_vector`."""
+    v = jnp.asarray(v, dtype=float)
+    return Params(v[..., 0], v[..., 1], v[..., 2], v[..., 3:6], v[..., 6:9])
+
+
+def to_dict(params: Params) -> dict[str, float]:
+    """The `params` object of the calibration JSON (angles in degrees), for one unit."""
+    v = [float(x) for x in jnp.ravel(to_vector(params))]
+    if len(v) != 9:
+        raise ValueError("to_dict takes the parameters of one unit; index a batch first")
+    v[:3] = [math.degrees(a) for a in v[:3]]
+    return dict(zip(PARAM_KEYS, v))
+
+
+def from_dict(d: dict) -> Params:
+    """Build `Params` from the calibration JSON's `params` object (angles in degrees).
+    Names every missing key."""
+    missing = [k for k in PARAM_KEYS if k not in d]
+    if missing:
+        raise KeyError(f"calibration parameters lack {', '.join(missing)}")
+    v = [float(d[k]) for k in PARAM_KEYS]
+    v[:3] = [math.radians(a) for a in v[:3]]
+    return from_vector(jnp.asarray(v))
+
+
+def matrix(params: Params) -> Float[Array, "... 3 3"]:
+    """M = T · SF, the lower-triangular matrix of eq. 5."""
+    sx, sy, sz = params.sf[..., 0], params.sf[..., 1], params.sf[..., 2]
+    zero = jnp.zeros_like(sx)
+    rows = [
+        jnp.stack([sx, zero, zero], axis=-1),
+        jnp.stack([params.alpha_yx * sx, sy, zero], axis=-1),
+        jnp.stack([params.alpha_zx * sx, params.alpha_zy * sy, sz], axis=-1),
+    ]
+    return jnp.stack(rows, axis=-2)
+
+
+def apply(params: Params, y_m: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """Eq. 5: the compensated platform vector of each raw reading `y_m`."""
+    M = matrix(params)
+    return jnp.einsum("...ij,...j->...i", M, y_m - params.bias)
+
+
+def invert(params: Params, y_p: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
+    """The exact inverse of `apply`: the raw reading that maps onto platform vector `y_p`.
+    (Forward substitution through the lower-triangular T · SF.)"""
+    sx, sy, sz = params.sf[..., 0], params.sf[..., 1], params.sf[..., 2]
+    ayx, azx, azy = params.alpha_yx, params.alpha_zx, params.alpha_zy
+    p0, p1, p2 = y_p[..., 0], y_p[..., 1], y_p[..., 2]
+    u0 = p0 / sx  # u = y_m − b, with M u = y_p
+    u1 = (p1 - ayx * sx * u0) / sy
+    u2 = (p2 - azx * sx * u0 - azy * sy * u1) / sz
+    return jnp.stack([u0, u1, u2], axis=-1) + params.bias
+
+
+def residuals(params: Params, y_m: Float[Array, "m 3"], reference) -> Float[Array, " m"]:
+    """Thin-Shell residuals |ŷ_i|² − |y|², one per position (units²)."""
+    y_p = apply(params, y_m)
+    return jnp.sum(y_p * y_p, axis=-1) - jnp.asarray(reference) ** 2
+
+
+def _count(y_m, mask):
+    if mask is None:
+        return y_m.shape[-2]
+    return jnp.sum(mask, axis=-1)
+
+
+def sigma(params: Params, y_m: Float[Array, "m 3"], reference, mask=None) -> Float[Array, ""]:
+    """σ of eq. 7: sqrt(Σ (|ŷ_i|² − |y|²)² / (m − 1)), in units².
+
+    `mask` (m,) of 0/1 marks the positions that count (for padded batches)."""
+    r = residuals(params, y_m, reference)
+    if mask is not None:
+        r = jnp.where(mask, r, 0.0)
+    return jnp.sqrt(jnp.sum(r * r, axis=-1) / (_count(y_m, mask) - 1))
+
+
+def norm_errors(params: Params, y_m: Float[Array, "m 3"], reference) -> Float[Array, " m"]:
+    """|ŷ_i| − |y| per position (units): the deviations of the paper's Fig. 4 and 5."""
+    return jnp.linalg.norm(apply(params, y_m), axis=-1) - jnp.asarray(reference)
+
+
+def norm_rmse(params: Params, y_m: Float[Array, "m 3"], reference, mask=None) -> Float[Array, ""]:
+    """sqrt(mean((|ŷ_i| − |y|)²)), in units: the quantity the paper's Table I calls RMSE."""
+    e = norm_errors(params, y_m, reference)
+    if mask is not None:
+        e = jnp.where(mask, e, 0.0)
+    return jnp.sqrt(jnp.sum(e * e, axis=-1) / _count(y_m, mask))
