@@ -68,7 +68,9 @@ def parse_axes(spec: str) -> np.ndarray:
 
 
 def _wrap360(deg):
-    return jnp.mod(deg, 360.0)
+    # jnp.mod(-1e-15, 360.0) rounds to 360.0: fold that back so headings stay in [0, 360).
+    w = jnp.mod(deg, 360.0)
+    return jnp.where(w >= 360.0, 0.0, w)
 
 
 def attitude_vector(acc_b, mag_b, declination_deg=0.0):
