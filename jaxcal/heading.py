@@ -81,7 +81,8 @@ def attitude_vector(acc_b, mag_b, declination_deg=0.0):
     mag_b = jnp.asarray(mag_b, dtype=float)
     na = jnp.linalg.norm(acc_b, axis=-1, keepdims=True)
     nm = jnp.linalg.norm(mag_b, axis=-1, keepdims=True)
-    ok = (na[..., 0] > 0) & (nm[..., 0] > 0)
+    ok_acc = na[..., 0] > 0
+    ok = ok_acc & (nm[..., 0] > 0)
     down = -acc_b / jnp.where(na > 0, na, 1.0)
     m_hat = mag_b / jnp.where(nm > 0, nm, 1.0)
     east = jnp.cross(down, m_hat)
@@ -98,8 +99,9 @@ def attitude_vector(acc_b, mag_b, declination_deg=0.0):
     pitch = jnp.degrees(jnp.arctan2(-down[..., 0], horiz))
     roll = jnp.degrees(jnp.arctan2(down[..., 1], down[..., 2]))
     nan = jnp.nan
-    pitch = jnp.where(ok, pitch, nan)
-    roll = jnp.where(ok & (horiz > _EPS), roll, nan)
+    # Tilt needs only the accelerometer: a dead magnetometer leaves pitch and roll defined.
+    pitch = jnp.where(ok_acc, pitch, nan)
+    roll = jnp.where(ok_acc & (horiz > _EPS), roll, nan)
     psi = jnp.where(ok & ok_field & ok_fwd, psi, nan)
     return pitch, roll, psi
 
@@ -120,14 +122,15 @@ def attitude_paper(acc_s, mag_s, declination_deg=0.0):
     psi = _wrap360(jnp.degrees(jnp.arctan2(num, den)) + declination_deg)  # corrected eq. 4
     na = jnp.linalg.norm(acc_s, axis=-1)
     nm = jnp.linalg.norm(mag_s, axis=-1)
-    ok = (na > 0) & (nm > 0)
+    ok_acc = na > 0
+    ok = ok_acc & (nm > 0)
     # The same degeneracy tests as the vector form, so both give NaN in the same cases.
     cross = jnp.linalg.norm(jnp.cross(acc_s, mag_s), axis=-1) / jnp.where(ok, na * nm, 1.0)
     ok_field = cross > _EPS
     ok_fwd = horiz / jnp.where(na > 0, na, 1.0) > _EPS
     nan = jnp.nan
-    pitch = jnp.where(ok, -jnp.degrees(theta), nan)
-    roll = jnp.where(ok & ok_fwd, jnp.degrees(phi), nan)
+    pitch = jnp.where(ok_acc, -jnp.degrees(theta), nan)
+    roll = jnp.where(ok_acc & ok_fwd, jnp.degrees(phi), nan)
     psi = jnp.where(ok & ok_field & ok_fwd, psi, nan)
     return pitch, roll, psi
 
