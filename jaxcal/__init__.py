@@ -8,6 +8,8 @@ float64 (`jax_enable_x64` is switched on when jaxcal is imported).
 from importlib.metadata import PackageNotFoundError, version
 
 from . import model as model
+from .calibration import Calibration as Calibration
+from .calibration import calibrate as calibrate
 from .heading import attitude as attitude
 from .heading import parse_axes as parse_axes
 from .io import InputError as InputError
@@ -15,6 +17,8 @@ from .io import load_calibration as load_calibration
 from .io import read_positions as read_positions
 from .model import Params as Params
 from .simulator import simulate as simulate
+from .solvers import METHODS as METHODS
+from .solvers import Settings as Settings
 
 try:
     __version__ = version("jaxcal")

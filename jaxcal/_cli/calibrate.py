@@ -1,10 +1,69 @@
-HELP = "calibrate (not there yet)"
+HELP = "fit the nine-parameter sensor error model to static positions"
+DESCRIPTION = """Calibrate one sensor from a positions CSV (x,y,z, or acc_*/mag_* columns with --sensor).
+Prints a short summary; --json writes the calibration JSON (the shared contract plus
+diagnostics and crb_sd). Exit code 2 for data that cannot determine the parameters, 1 when
+the solve did not converge (the JSON is still written, with converged false)."""
 
 
 def add_arguments(p):
-    pass
+    from ..solvers import METHODS
+
+    p.add_argument("file", metavar="FILE.csv")
+    p.add_argument("--sensor", choices=("acc", "mag"), help="which columns to use (not needed for an x,y,z file)")
+    p.add_argument("--reference", required=True, metavar="VALUE",
+                   help="the known magnitude |y| in the data's units (e.g. 1000 for mg, the local field in mG)")
+    p.add_argument("--method", default="lm", choices=METHODS)
+    p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
+    p.add_argument("--noise-sd", type=float, default=None, metavar="SD",
+                   help="per-axis noise sd of one position's reading, for the Cramer-Rao bound (default: from the residuals)")
+    p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
+    p.add_argument("--json", metavar="OUT.json", help="write the calibration JSON")
+
+
+def parse_reference(args, units):
+    """The reference magnitude from --reference (a plain number in the data's units)."""
+    from ..io import InputError
+
+    try:
+        ref = float(args.reference)
+    except ValueError:
+        raise InputError(f"--reference {args.reference!r} is not a number; give |y| in the data's units{' (' + units + ')' if units else ''}") from None
+    return ref
 
 
 def run(args):
-    print("jaxcal calibrate: not there yet")
-    return 0
+    import sys
+    import warnings
+
+    from .. import model
+    from ..calibration import calibrate
+    from ..io import read_positions, save_json
+
+    pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid)
+    if pos.dropped:
+        print(f"jaxcal calibrate: skipped {pos.dropped} invalid row(s)", file=sys.stderr)
+    ref = parse_reference(args, pos.units)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = calibrate(pos.xyz, ref, method=args.method, thinshell_mode=args.thinshell_mode, noise_sd=args.noise_sd)
+    for w in caught:
+        print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
+    u = pos.units or "units"
+    label = f"{args.method}" + (f" ({args.thinshell_mode})" if args.method == "thinshell" else "")
+    state = "converged" if res.converged else "NOT CONVERGED"
+    print(f"{pos.path}: {res.n_positions} positions, sensor {pos.sensor or '-'}, reference {ref:g} {u}")
+    print(f"method {label}: {state} ({res.reason}), {res.iterations} iterations"
+          + (f", {res.evaluations} sigma evaluations" if res.evaluations else ""))
+    d = model.to_dict(res.params)
+    for k in model.PARAM_KEYS:
+        unit = "deg" if k.endswith("_deg") else ("" if k.startswith("sf") else u)
+        crb = res.crb_sd.get(k)
+        print(f"  {k:<13} {d[k]:>12.6g} {unit:<4}" + (f"  (CRB sd {crb:.2g})" if crb is not None else ""))
+    print(f"  sigma {res.sigma_before:.6g} -> {res.sigma_after:.6g} {u}^2;  RMSE {res.rmse_before:.4g} -> {res.rmse_after:.4g} {u}")
+    cond = res.diagnostics["condition_number"]
+    print(f"  noise sd {res.noise_sd:.3g} {u} ({res.noise_sd_source}); Jacobian condition number "
+          + (f"{cond:.3g}" if cond is not None else "inf"))
+    if args.json:
+        save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units))
+        print(f"wrote {args.json}")
+    return 0 if res.converged else 1

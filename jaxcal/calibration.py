@@ -1,0 +1,170 @@
+"""`jaxcal.calibrate`: one call for every method, one result type.
+
+    result = jaxcal.calibrate(positions, reference, method="lm")
+
+`positions` is an (m, 3) array in any units, `reference` the known magnitude |y| in the same
+units (1000 for an accelerometer in mg; the local field for a magnetometer). The engines are
+in `jaxcal.solvers` (pure, jitted); this module validates on the host, calls one of them and
+adds σ/RMSE before and after, diagnostics and the Cramér–Rao bound.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import jax.numpy as jnp
+import numpy as np
+
+from . import diagnostics as dg
+from . import model
+from .io import calibration_record
+from .solvers import METHODS, STATUS, Settings, solve
+
+_REASONS = {
+    "converged": "converged",
+    "max_steps": "not converged: the step limit was reached",
+    "singular": "not converged: a singular linear system (parameters not determined by the data)",
+    "diverged": "not converged: the solver diverged",
+    "nonfinite": "not converged: non-finite values (NaN or inf) during the solve",
+    "other": "not converged",
+}
+_THINSHELL_REASONS = {
+    ("faithful", "converged"): "intervals closed (faithful search: not in general the least-squares optimum)",
+    ("faithful", "max_steps"): "not converged: intervals still open after the sweeps",
+    ("default", "max_steps"): "not converged: sigma still falling in the last round; add rounds",
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Calibration:
+    """The result of `calibrate`. σ in (units)², RMSE in units, `crb_sd` keyed as `params`
+    (angles in degrees); `residuals` are |ŷ_i|² − |y|² per position after the fit."""
+
+    params: model.Params
+    method: str
+    converged: bool
+    reason: str
+    iterations: int
+    evaluations: int | None
+    sigma_before: float
+    sigma_after: float
+    rmse_before: float
+    rmse_after: float
+    residuals: np.ndarray
+    reference: float
+    n_positions: int
+    noise_sd: float
+    noise_sd_source: str
+    crb_sd: dict
+    diagnostics: dict
+
+    def to_json(self, *, sensor=None, units=None, **extra) -> dict:
+        """The calibration JSON: the shared-model contract plus `diagnostics`, `crb_sd`, and
+        the solve's `reason`, `evaluations`, `noise_sd`."""
+        return calibration_record(
+            sensor=sensor, units=units, reference=self.reference, method=self.method,
+            params=model.to_dict(self.params), sigma_before=self.sigma_before, sigma_after=self.sigma_after,
+            rmse_before=self.rmse_before, rmse_after=self.rmse_after, converged=self.converged,
+            iterations=self.iterations, n_positions=self.n_positions, reason=self.reason,
+            evaluations=self.evaluations, noise_sd=self.noise_sd, noise_sd_source=self.noise_sd_source,
+            diagnostics=self.diagnostics, crb_sd=self.crb_sd, **extra,
+        )
+
+
+def _intervals_from_dict(intervals, lo, hi):
+    """Override Thin-Shell intervals: {key: (lo, hi)} with JSON keys (angles in degrees)."""
+    lo, hi = np.array(lo), np.array(hi)
+    for key, (a, b) in intervals.items():
+        if key not in model.PARAM_KEYS:
+            raise ValueError(f"unknown parameter {key!r} in intervals; use {', '.join(model.PARAM_KEYS)}")
+        if not a < b:
+            raise ValueError(f"interval for {key} must have lo < hi, got ({a}, {b})")
+        i = model.PARAM_KEYS.index(key)
+        scale = math.pi / 180 if i < 3 else 1.0
+        lo[i], hi[i] = a * scale, b * scale
+    return jnp.asarray(lo), jnp.asarray(hi)
+
+
+def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str = "default",
+              init: model.Params | None = None, intervals: dict | None = None, noise_sd: float | None = None,
+              settings: Settings | None = None, warn: bool = True) -> Calibration:
+    """Fit the nine-parameter SEM to static positions.
+
+    **Arguments:**
+    - `positions`: (m, 3) raw readings, any units; `reference`: |y| in the same units.
+    - `method`: one of `lm` (default), `gn`, `dogleg`, `bfgs`, `thinshell`, `ellipsoid`.
+    - `thinshell_mode`: `default` (re-opened intervals; reaches the least-squares optimum) or
+      `faithful` (the paper's search as printed).
+    - `init`: start of the iterative methods (default: the ellipsoid fit).
+    - `intervals`: Thin-Shell intervals to override, {`"b_x"`: (lo, hi), ...}, JSON keys
+      and units (angles in degrees).
+    - `noise_sd`: per-axis reading noise sd of one position (input units) for the CRB;
+      default: estimated from the residuals.
+    - `settings`: `solvers.Settings` (tolerances, step limit, Thin-Shell schedule).
+
+    **Returns:** a `Calibration`. Data that cannot determine the parameters raise
+    `InputError`; an unconverged solve is returned with `converged=False` and a reason (and
+    a `RuntimeWarning`).
+    """
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    y = dg.check_inputs(positions, reference)
+    reference = float(reference)
+    settings = settings or Settings()
+    settings = dataclasses.replace(settings, thinshell_mode=thinshell_mode)
+    lo = hi = None
+    if method == "thinshell" and intervals:
+        from .thinshell import initial_intervals
+
+        lo, hi = _intervals_from_dict(intervals, *initial_intervals(jnp.asarray(y), reference))
+    init_v = None if init is None else model.to_vector(init)
+    out = solve(y, reference, None, init_v, lo, hi, method=method, settings=settings)
+    v = jnp.asarray(out.vector)
+    status = STATUS[int(out.status)]
+    if method == "thinshell":
+        reason = _THINSHELL_REASONS.get((thinshell_mode, status), _REASONS[status])
+    else:
+        reason = _REASONS[status]
+    converged = status == "converged"
+    if noise_sd is not None and not (noise_sd > 0 and math.isfinite(noise_sd)):
+        raise ValueError(f"noise_sd must be a positive number, got {noise_sd}")
+    sm = {k: np.asarray(x) for k, x in dg.summary(v, jnp.asarray(y), reference, None,
+                                                   jnp.nan if noise_sd is None else noise_sd).items()}
+    finite = bool(np.all(np.isfinite(np.asarray(v))))
+    noise = float(sm["noise_sd"])
+    crb = {k: (x if math.isfinite(x) else None) for k, x in dg.sd_to_dict(sm["crb_sd"]).items()}
+    cond = float(sm["condition_number"])
+    ok_after, txt_after = dg.coverage_report(sm["coverage_after"] if finite else sm["coverage_before"])
+    notes = []
+    if not ok_after:
+        notes.append(f"weak coverage: fewer than {dg.MIN_PER_QUADRANT} positions in some quadrant per axis "
+                     f"({txt_after}); add positions rotated about the axes with few")
+    if not cond <= dg.CONDITION_LIMIT:
+        notes.append(f"poorly determined: Jacobian condition number {cond:.3g}")
+    if not converged:
+        notes.append(f"{method}: {reason}")
+    diagnostics = {
+        "coverage_before": sm["coverage_before"].tolist(),
+        "coverage_after": sm["coverage_after"].tolist(),
+        "coverage_ok": ok_after,
+        "min_per_quadrant": dg.MIN_PER_QUADRANT,
+        "condition_number": cond if math.isfinite(cond) else None,
+        "planarity": float(sm["planarity"]),
+        "warnings": notes,
+    }
+    if warn:
+        for n in notes:
+            warnings.warn(n, RuntimeWarning, stacklevel=2)
+    f = lambda k: float(sm[k])
+    return Calibration(
+        params=model.from_vector(v), method=method, converged=converged, reason=reason, iterations=int(out.iterations),
+        evaluations=None if int(out.evaluations) < 0 else int(out.evaluations),
+        sigma_before=f("sigma_before"), sigma_after=f("sigma_after"),
+        rmse_before=f("rmse_before"), rmse_after=f("rmse_after"),
+        residuals=sm["residuals"], reference=reference, n_positions=len(y), noise_sd=noise,
+        noise_sd_source="given" if noise_sd is not None else "residuals",
+        crb_sd=crb, diagnostics=diagnostics,
+    )
+

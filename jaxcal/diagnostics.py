@@ -1,0 +1,199 @@
+"""Diagnostics of a calibration problem: can the data determine the nine parameters, how
+well, and how good the coverage is. The pure functions vmap over units (the batch engine
+uses them); `check_inputs` is the host-side gate that refuses hopeless data with an
+`InputError` that says what to do.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import model
+from .io import MIN_POSITIONS, InputError
+from .model import PARAM_KEYS
+
+#: The paper's coverage rule: at least this many positions per quadrant per axis.
+MIN_PER_QUADRANT = 3
+#: Below this ratio of the smallest to the largest singular value of the centred positions
+#: they lie on one plane (a great circle) or on one cone (a small circle): refused.
+PLANARITY_LIMIT = 0.02
+#: Above this condition number of the Jacobian the parameters are not determined.
+CONDITION_LIMIT = 1e10
+#: A reference more than this far (relative) from the median |y| is refused.
+REFERENCE_TOLERANCE = 0.20
+
+
+def coverage(vectors, mask=None):
+    """Positions per quadrant per axis: (3, 4) counts. For each axis k, a position's
+    direction is projected onto the plane of the other two axes (in cyclic order) and
+    counted in the quadrant of that projection; directions within ~11° of axis k (projection
+    below 0.2 of the length) count nowhere, as they say nothing about rotation about k.
+
+    Pass vectors centred on the sphere (calibrated, or raw minus the bias)."""
+    v = jnp.asarray(vectors, dtype=float)
+    ok = jnp.ones(v.shape[:-1], bool) if mask is None else mask
+    n = jnp.linalg.norm(v, axis=-1)
+    rows = []
+    for k in range(3):
+        a, b = v[..., (k + 1) % 3], v[..., (k + 2) % 3]
+        use = ok & (jnp.hypot(a, b) > 0.2 * n)
+        q = jnp.where(a >= 0, jnp.where(b >= 0, 0, 3), jnp.where(b >= 0, 1, 2))
+        rows.append(jnp.stack([jnp.sum(use & (q == i)) for i in range(4)]))
+    return jnp.stack(rows)
+
+
+def planarity(y, mask=None):
+    """Smallest over largest singular value of the centred positions (0: one plane)."""
+    ok = jnp.ones(y.shape[0], bool) if mask is None else mask
+    w = ok.astype(y.dtype)
+    c = jnp.sum(y * w[:, None], axis=0) / jnp.sum(w)
+    s = jnp.linalg.svd((y - c) * w[:, None], compute_uv=False)
+    return s[-1] / s[0]
+
+
+def _jacobian(vector, y, reference, mask):
+    from .solvers import scaled_residuals, _normalise
+
+    args = (y, reference, jnp.ones(y.shape[0], bool) if mask is None else mask)
+    return jax.jacfwd(scaled_residuals)(_normalise(vector, reference), args)
+
+
+def condition_number(vector, y, reference, mask=None):
+    """Condition number of the Jacobian of the residuals (normalised parameters: angles,
+    scale factors, bias/|y|; residuals / |y|²) at `vector`."""
+    s = jnp.linalg.svd(_jacobian(vector, y, reference, mask), compute_uv=False)
+    return s[0] / s[-1]
+
+
+def residual_sd_factor(vector, y):
+    """2 |Mᵀ ŷ_i| per position: the sd of residual i per unit of per-axis reading noise
+    (first order: d(|ŷ|²)/dy_m = 2 Mᵀ ŷ)."""
+    p = model.from_vector(vector)
+    yp = model.apply(p, y)
+    g = jnp.einsum("ji,mj->mi", model.matrix(p), yp)
+    return 2.0 * jnp.linalg.norm(g, axis=-1)
+
+
+def noise_sd_estimate(vector, y, reference, mask=None):
+    """Per-axis reading noise sd implied by the residuals at the fit (m − 9 dof)."""
+    ok = jnp.ones(y.shape[0], bool) if mask is None else mask
+    r = model.residuals(model.from_vector(vector), y, reference) / residual_sd_factor(vector, y)
+    r = jnp.where(ok, r, 0.0)
+    return jnp.sqrt(jnp.sum(r * r) / (jnp.sum(ok) - 9))
+
+
+def crb_covariance(vector, y, reference, noise_sd, mask=None):
+    """Cramér–Rao bound of the nine parameters (model units: radians, –, input units) for
+    a per-axis Gaussian reading noise of sd `noise_sd` on each position, the reference
+    known exactly: (Σ_i g_i g_iᵀ / var_i)⁻¹ with g_i = ∂r_i/∂θ, var_i = noise_sd² (2|Mᵀŷ_i|)²."""
+    ok = jnp.ones(y.shape[0], bool) if mask is None else mask
+
+    def r(v):
+        return model.residuals(model.from_vector(v), y, reference)
+
+    J = jax.jacfwd(r)(vector)
+    sd = noise_sd * residual_sd_factor(vector, y)
+    Jw = jnp.where(ok[:, None], J / sd[:, None], 0.0)
+    return jnp.linalg.inv(Jw.T @ Jw)
+
+
+def crb_sd(vector, y, reference, noise_sd, mask=None):
+    """CRB sd (9,) in model units (angles in radians)."""
+    return jnp.sqrt(jnp.diag(crb_covariance(vector, y, reference, noise_sd, mask)))
+
+
+def sd_to_dict(sd) -> dict[str, float]:
+    """Model-unit sds (9,) → the JSON keys (angles in degrees)."""
+    sd = [float(x) for x in np.asarray(sd)]
+    sd[:3] = [math.degrees(a) for a in sd[:3]]
+    return dict(zip(PARAM_KEYS, sd))
+
+
+# --- host-side checks ------------------------------------------------------------------
+
+_KNOWN_MAGNITUDES = [
+    (1.0, "g (gravity in g)"), (9.80665, "m/s² (gravity)"), (1000.0, "mg (gravity)"),
+    (0.5, "gauss (Earth field 0.25–0.65 G)"), (500.0, "mG (Earth field 250–650 mG)"),
+    (50.0, "µT (Earth field 25–65 µT)"), (50000.0, "nT (Earth field 25 000–65 000 nT)"),
+    (1000.0 / 3.33, "raw ADIS16405 accelerometer codes (3.33 mg/LSB)"),
+]
+
+
+def guess_units(median_norm: float) -> str:
+    """What units a set of readings with this median magnitude looks like."""
+    best = min(_KNOWN_MAGNITUDES, key=lambda kv: abs(math.log(median_norm / kv[0])))
+    return best[1]
+
+
+def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS) -> np.ndarray:
+    """Refuse data that cannot determine the nine parameters; returns y as float (m, 3)."""
+    y = np.asarray(y, dtype=float)
+    if y.ndim != 2 or y.shape[1] != 3:
+        raise InputError(f"positions must be an (m, 3) array, got shape {y.shape}")
+    bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
+    if bad.size:
+        raise InputError(f"position {bad[0]} is NaN or infinite ({bad.size} such); remove those rows")
+    try:
+        reference = float(reference)
+    except (TypeError, ValueError):
+        raise InputError(f"the reference must be a number, got {reference!r}") from None
+    if not math.isfinite(reference) or reference <= 0:
+        raise InputError(f"the reference magnitude must be a positive number, got {reference}")
+    if len(y) < min_positions:
+        raise InputError(f"{len(y)} positions: the nine-parameter model needs at least {min_positions} (the paper uses 21 to 36)")
+    med = float(np.median(np.linalg.norm(y, axis=1)))
+    if med == 0 or abs(med - reference) > REFERENCE_TOLERANCE * reference:
+        hint = f"; the data look like {guess_units(med)}" if med > 0 else ""
+        raise InputError(
+            f"median |y| of the data is {med:.6g} but the reference is {reference:.6g} "
+            f"(more than {REFERENCE_TOLERANCE:.0%} apart){hint}: give the reference in the data's units"
+        )
+    pl = float(planarity(jnp.asarray(y)))
+    if pl < PLANARITY_LIMIT:
+        raise InputError(
+            f"all positions lie on one plane or one cone (singular value ratio {pl:.2g}): the nine "
+            "parameters are not determined; add positions rotated about the other axes"
+        )
+    return y
+
+
+def coverage_report(counts) -> tuple[bool, str]:
+    """(meets the paper's rule, a one-line summary) for (3, 4) quadrant counts."""
+    counts = np.asarray(counts)
+    ok = bool((counts >= MIN_PER_QUADRANT).all())
+    txt = "; ".join(f"{a}: {'/'.join(str(int(c)) for c in row)}" for a, row in zip("xyz", counts))
+    return ok, txt
+
+
+@jax.jit
+def summary(vector, y, reference, mask=None, noise_sd=jnp.nan):
+    """Everything reported about one fit, in one jitted (and vmap-able) call: σ and RMSE
+    before (identity) and after, residuals, the noise estimate, the CRB sd (with `noise_sd`,
+    or the estimate when it is NaN), the condition number, coverage before (raw minus the
+    data centre) and after, and planarity. NaN where the fit is not finite."""
+    from .thinshell import data_centre_radius
+
+    mask = jnp.ones(y.shape[0], bool) if mask is None else mask
+    p = model.from_vector(vector)
+    ident = model.Params.identity()
+    est = noise_sd_estimate(vector, y, reference, mask)
+    sd = jnp.where(jnp.isnan(noise_sd), est, noise_sd)
+    centre = data_centre_radius(y, mask)[0]
+    return {
+        "sigma_before": model.sigma(ident, y, reference, mask),
+        "sigma_after": model.sigma(p, y, reference, mask),
+        "rmse_before": model.norm_rmse(ident, y, reference, mask),
+        "rmse_after": model.norm_rmse(p, y, reference, mask),
+        "residuals": jnp.where(mask, model.residuals(p, y, reference), jnp.nan),
+        "noise_sd_estimate": est,
+        "noise_sd": sd,
+        "crb_sd": crb_sd(vector, y, reference, sd, mask),
+        "condition_number": condition_number(vector, y, reference, mask),
+        "coverage_before": coverage(y - centre, mask),
+        "coverage_after": coverage(model.apply(p, y), mask),
+        "planarity": planarity(y, mask),
+    }
