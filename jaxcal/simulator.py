@@ -196,11 +196,15 @@ def protocol_rotations(protocol: str, sensor: str, positions: int | None, rng) -
 
 def random_unit(sensor: str, rng) -> model.Params:
     """A unit drawn from data-sheet tolerances: angles N(0, non-orthogonality), scale factors
-    uniform over nominal/sensitivity for the data sheet's sensitivity range, biases N(0, 1σ)."""
+    actual sensitivity / nominal with the sensitivity uniform over the data sheet's range,
+    biases N(0, 1σ).
+
+    The raw reading is counts × nominal sensitivity and the true value counts × actual
+    sensitivity, so the SEM's SF (true = SF · raw) is actual / nominal."""
     ds = DATASHEET[sensor]
     lo, nom, hi = ds["sens"]
     angles = np.radians(rng.normal(scale=ds["nonorth_deg"], size=3))
-    sf = nom / rng.uniform(lo, hi, size=3)
+    sf = rng.uniform(lo, hi, size=3) / nom
     bias = rng.normal(scale=ds["bias_sd"], size=3)
     return model.Params(angles[0], angles[1], angles[2], sf, bias)
 
