@@ -131,6 +131,7 @@ def euler(C: np.ndarray):
     pitch = np.degrees(np.arcsin(np.clip(-C[..., 2, 0], -1.0, 1.0)))
     roll = np.degrees(np.arctan2(C[..., 2, 1], C[..., 2, 2]))
     yaw = np.mod(np.degrees(np.arctan2(C[..., 1, 0], C[..., 0, 0])), 360.0)
+    yaw = np.where(yaw >= 360.0, 0.0, yaw)  # np.mod(-1e-15, 360.0) rounds to 360.0
     return yaw, pitch, roll
 
 
