@@ -77,7 +77,9 @@ def read_table(path) -> Table:
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
     try:
-        with open(path, newline="") as f:
+        # utf-8-sig: spreadsheets save "CSV UTF-8" with a byte order mark, which would
+        # otherwise stick to the first column name.
+        with open(path, newline="", encoding="utf-8-sig") as f:
             reader = csv.reader(f)
             header = next(reader, None)
             rows, lines = [], []
