@@ -176,7 +176,9 @@ def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = Fals
     cols, sensor, units = sensor_columns(table, sensor)
     values = table.numeric(cols)
     keys = table.numeric(["position"])[:, 0] if table.has("position") else None
-    ok, dropped = valid_rows(table, values, drop_invalid)
+    # A NaN/inf position id is an invalid row too (else those rows silently form one position).
+    checked = values if keys is None else np.column_stack([values, keys])
+    ok, dropped = valid_rows(table, checked, drop_invalid)
     values = values[ok]
     if keys is not None:
         ids, xyz, counts = group_mean(keys[ok], values)
@@ -203,12 +205,14 @@ def read_pairs(path, *, drop_invalid: bool = False):
     if missing:
         raise InputError(f"{table.path}: heading needs columns {', '.join(missing)} (header: {','.join(table.header)})")
     values = table.numeric(need)
-    ok, invalid = valid_rows(table, values, drop_invalid)
+    keys = table.numeric(["position"])[:, 0] if table.has("position") else None
+    checked = values if keys is None else np.column_stack([values, keys])
+    ok, invalid = valid_rows(table, checked, drop_invalid)
     ids = None
-    if table.has("position"):
+    if keys is not None:
         if not ok.any():
             raise InputError(f"{table.path}: no valid rows left")
-        ids, values, _ = group_mean(table.numeric(["position"])[ok, 0], values[ok])
+        ids, values, _ = group_mean(keys[ok], values[ok])
     else:
         values[~ok] = np.nan
     return values[:, :3], values[:, 3:], ids, invalid
