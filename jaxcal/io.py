@@ -278,7 +278,8 @@ def load_calibration(path) -> dict:
         raise InputError(f"{path}: expected a JSON object")
     if rec.get("format") != CALIBRATION_FORMAT:
         raise InputError(f"{path}: format is {rec.get('format')!r}, expected {CALIBRATION_FORMAT!r}")
-    if rec.get("version") != CALIBRATION_VERSION:
+    # isinstance(True, int) and True == 1: a JSON true is not a version or a number here.
+    if isinstance(rec.get("version"), bool) or rec.get("version") != CALIBRATION_VERSION:
         raise InputError(f"{path}: version {rec.get('version')!r} is not supported (this jaxcal reads version {CALIBRATION_VERSION})")
     missing = [k for k in CALIBRATION_KEYS if k not in rec]
     if missing:
@@ -289,7 +290,8 @@ def load_calibration(path) -> dict:
     missing = [k for k in PARAM_KEYS if k not in params]
     if missing:
         raise InputError(f"{path}: params lack {', '.join(missing)}")
-    bad = [k for k in PARAM_KEYS if not isinstance(params[k], (int, float)) or not math.isfinite(params[k])]
+    bad = [k for k in PARAM_KEYS if isinstance(params[k], bool) or not isinstance(params[k], (int, float))
+           or not math.isfinite(params[k])]
     if bad:
         raise InputError(f"{path}: params {', '.join(bad)} must be finite numbers")
     return rec
