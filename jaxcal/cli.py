@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 
 from .io import InputError
@@ -39,7 +40,25 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# An axis mapping such as -Y+X+Z starts with "-", so argparse takes `--axes -Y+X+Z` for two
+# options and fails with "expected one argument". No option name contains "+", so a token
+# of this shape is always a value: glue it to the option before it (`--axes=-Y+X+Z`).
+_AXIS_VALUE = re.compile(r"[+-][XYZ][+-][XYZ][+-][XYZ]", re.IGNORECASE)
+
+
+def _glue_axis_values(argv: list[str]) -> list[str]:
+    out: list[str] = []
+    for a in argv:
+        prev = out[-1] if out else ""
+        if _AXIS_VALUE.fullmatch(a) and prev.startswith("--") and prev != "--" and "=" not in prev:
+            out[-1] = f"{prev}={a}"
+        else:
+            out.append(a)
+    return out
+
+
 def main(argv=None) -> int:
+    argv = _glue_axis_values(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     from ._config import enable_compilation_cache
 
