@@ -62,6 +62,8 @@ def run(args):
         pitch, roll, psi = attitude(acc, mag, axes=args.axes, convention=conv, declination_deg=args.declination or 0.0)
     for w in caught:
         print(f"jaxcal heading: warning: {w.message}", file=sys.stderr)
+    if ids is not None and np.all(ids == np.round(ids)):
+        ids = ids.astype(np.int64)  # position 3 comes back as 3, not 3.0 (ids are read as floats)
     cols = {"position": ids} if ids is not None else {}
     cols.update({"pitch_deg": pitch, "roll_deg": roll, "heading_deg": psi})
     write_csv(args.out or sys.stdout, cols)
