@@ -176,13 +176,19 @@ def paper_rotations(per_axis: int, rng, jitter_deg: float = 2.0) -> np.ndarray:
 
 def protocol_rotations(protocol: str, sensor: str, positions: int | None, rng) -> np.ndarray:
     """Body-to-navigation rotations (m, 3, 3) of a protocol."""
+    # `positions or default` would turn 0 into the default and a negative count into an
+    # empty session (a traceback later): reject them here.
     if protocol == "paper":
+        if positions is not None and positions < 3:
+            raise ValueError(f"the paper protocol needs at least 3 positions (one per axis), got {positions}")
         if positions is not None and positions % 3:
             raise ValueError(f"the paper protocol needs a multiple of 3 positions (3 axes), got {positions}")
-        per_axis = positions // 3 if positions else (7 if sensor == "mag" else 12)
+        per_axis = positions // 3 if positions is not None else (7 if sensor == "mag" else 12)
         return paper_rotations(per_axis, rng)
     if protocol == "random":
-        return _random_rotations(rng, positions or 36)
+        if positions is not None and positions < 1:
+            raise ValueError(f"the random protocol needs at least 1 position, got {positions}")
+        return _random_rotations(rng, 36 if positions is None else positions)
     if protocol == "heading-sweep":
         if positions is not None:
             raise ValueError("heading-sweep has a fixed set of 64 positions; do not pass --positions")
