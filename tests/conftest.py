@@ -1,0 +1,85 @@
+"""Shared test set-up: float64, no persistent compilation cache, and helpers for files and
+the command line.
+
+Fixtures:
+
+- `write_text(name, text)`: write `text` to `tmp_path / name`, return the path.
+- `write_columns(name, columns)`: write a dict of equal-length columns as a CSV (with
+  `jaxcal.io.write_csv`), return the path.
+- `run_cli(*args)`: run `jaxcal.cli.main` in-process; returns `(code, stdout, stderr)`.
+- `run_console(*args)`: run the installed `jaxcal` console script in a subprocess; returns
+  the `subprocess.CompletedProcess` (text mode).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import pytest
+
+jax.config.update("jax_enable_x64", True)
+
+# The CLI switches on JAX's persistent compilation cache in the user's cache directory.
+# Tests must not write there (and must not depend on what an earlier run left there), so
+# unless the caller chose a directory, switch it off for in-process and subprocess runs.
+os.environ.setdefault("JAXCAL_CACHE_DIR", "off")
+
+
+@pytest.fixture
+def write_text(tmp_path):
+    def write(name: str, text: str):
+        path = tmp_path / name
+        path.write_text(text)
+        return path
+
+    return write
+
+
+@pytest.fixture
+def write_columns(tmp_path):
+    from jaxcal.io import write_csv
+
+    def write(name: str, columns: dict):
+        path = tmp_path / name
+        write_csv(path, columns)
+        return path
+
+    return write
+
+
+@pytest.fixture
+def run_cli(capsys):
+    """`jaxcal ARGS...` in-process. argparse's exits (`--help`, usage errors) become codes."""
+    from jaxcal.cli import main
+
+    def run(*args):
+        capsys.readouterr()  # drop anything printed before this call
+        try:
+            code = main([str(a) for a in args])
+        except SystemExit as e:
+            code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        out, err = capsys.readouterr()
+        return code, out, err
+
+    return run
+
+
+@pytest.fixture
+def run_console(tmp_path):
+    """The installed `jaxcal` console script (what a user types), run in `tmp_path`."""
+    exe = shutil.which("jaxcal")
+    if exe is None:  # installed into this interpreter's environment but not on PATH
+        candidate = os.path.join(os.path.dirname(sys.executable), "jaxcal")
+        exe = candidate if os.path.exists(candidate) else None
+    if exe is None:
+        pytest.fail("the jaxcal console script is not installed: run pip install -e '.[test]'")
+
+    def run(*args, timeout: float = 120):
+        return subprocess.run([exe, *map(str, args)], cwd=tmp_path, capture_output=True, text=True,
+                              timeout=timeout)
+
+    return run
