@@ -43,16 +43,16 @@ STATUS = ("converged", "max_steps", "singular", "diverged", "nonfinite", "other"
 class Settings:
     """Static solver settings (hashable: part of the jit cache key).
 
-    `rtol`/`atol` are optimistix's tolerances on the normalised problem. The Thin-Shell
-    schedule: `rounds` × `sweeps`, widths × `shrink` per round (`default` mode);
-    `faithful_sweeps` sweeps of one round (`faithful`)."""
+    `rtol`/`atol` are optimistix's tolerances on the normalised problem. Thin-Shell:
+    `faithful_sweeps` sweeps of the printed search (both modes), then in `default` mode
+    `rounds` re-opened rounds of `sweeps` sweeps, widths × `shrink` per round."""
 
     rtol: float = 1e-10
-    atol: float = 1e-14
+    atol: float = 1e-12
     max_steps: int = 256
     thinshell_mode: str = "default"
-    rounds: int = 24
-    sweeps: int = 20
+    rounds: int = 8
+    sweeps: int = 30
     shrink: float = 0.5
     faithful_sweeps: int = 60
 
@@ -121,17 +121,21 @@ def ellipsoid_fit(y, reference, mask=None):
 
 
 def data_guess(y, reference, mask=None):
-    """A start from the data alone: no angles, scale from the half-ranges, bias at the centre."""
-    centre, half = thinshell.data_centre_radius(y, mask)
-    return jnp.concatenate([jnp.zeros(3), reference / half, centre])
+    """A start from the data alone: no angles, the centre and radius of a sphere fit."""
+    centre, radius = thinshell.sphere_fit(y, mask)
+    return jnp.concatenate([jnp.zeros(3), jnp.full(3, reference / radius), centre])
 
 
 def initial_vector(y, reference, mask=None):
-    """The default start of the iterative methods: the ellipsoid fit, or the data guess
-    where the fit is not a valid ellipsoid (NaN or a non-positive scale factor)."""
-    e = ellipsoid_fit(y, reference, mask)
-    ok = jnp.all(jnp.isfinite(e)) & jnp.all(e[3:6] > 0)
-    return jnp.where(ok, e, data_guess(y, reference, mask))
+    """The default start of the iterative methods: the ellipsoid fit or the sphere fit,
+    whichever has the lower σ (the ellipsoid fit is poor, or not an ellipsoid, when the
+    positions cover the sphere badly)."""
+    mask = _mask_or_ones(y, mask)
+    cands = jnp.stack([ellipsoid_fit(y, reference, mask), data_guess(y, reference, mask)])
+    s = jax.vmap(lambda v: model.sigma(model.from_vector(v), y, reference, mask))(cands)
+    ok = jnp.all(jnp.isfinite(cands), axis=1) & jnp.all(cands[:, 3:6] > 0, axis=1) & jnp.isfinite(s)
+    s = jnp.where(ok, s, jnp.inf)
+    return cands[jnp.argmin(s)]
 
 
 def _status_of(result):
@@ -188,10 +192,11 @@ def solve(y, reference, mask=None, init=None, lo=None, hi=None, *, method: str =
             lo = lo0 if lo is None else lo
             hi = hi0 if hi is None else hi
         if settings.thinshell_mode == "faithful":
-            rounds, sweeps = 1, settings.faithful_sweeps
+            v, ok, ev = thinshell.faithful(y, reference, lo, hi, mask, sweeps=settings.faithful_sweeps)
+            it = settings.faithful_sweeps
         else:
-            rounds, sweeps = settings.rounds, settings.sweeps
-        v, ok, it, ev = thinshell.search(y, reference, lo, hi, mask, rounds=rounds, sweeps=sweeps, shrink=settings.shrink)
+            v, ok, it, ev = thinshell.search(y, reference, lo, hi, mask, rounds=settings.rounds, sweeps=settings.sweeps,
+                                             shrink=settings.shrink, faithful_sweeps=settings.faithful_sweeps)
         status = jnp.where(ok, 0, jnp.where(jnp.all(jnp.isfinite(v)), STATUS.index("max_steps"), STATUS.index("nonfinite")))
         return Solved(v, status, jnp.asarray(it), jnp.asarray(ev))
     v0 = initial_vector(y, reference, mask) if init is None else jnp.asarray(init, dtype=float)

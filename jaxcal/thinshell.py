@@ -14,18 +14,23 @@ not available) are settings, chosen here:
 
 * order: the nine parameters in the JSON order (α_yx, α_zx, α_zy, sf_x..z, b_x..z), one
   step each per *sweep*;
-* initial intervals (`initial_intervals`): biases = data centre ± a quarter of the data
-  radius, scale factors = reference / per-axis half-range ± 10 %, angles 0 ± 3°;
+* initial intervals (`initial_intervals`): biases = the centre of the sphere fitted to the
+  data ± a quarter of its radius, scale factors = reference / that radius ± 10 %, angles
+  0 ± 3°;
 * stopping: a fixed number of sweeps per round.
 
 Two modes:
 
-* `faithful`: one round; the intervals only ever shrink, as printed. Because parameters are
-  correlated an interval can close before its neighbours settle, and the search stalls
+* `faithful` (`faithful`): the intervals only ever shrink, as printed. Because parameters
+  are correlated an interval can close before its neighbours settle, and the search stalls
   above the least-squares optimum (measured in `tests/test_calibration.py`).
-* `default`: `rounds` rounds; each re-opens the intervals around the current estimate with
-  the initial widths times `shrink ** round`, so the search keeps moving until σ stops
-  falling and reaches the least-squares optimum.
+* `default` (`search`): the faithful search, then rounds that re-open the intervals around
+  the estimate on a shrinking schedule. Re-opening along the nine parameter axes alone is
+  not enough on poorly conditioned data (it crawls along narrow valleys: measured σ still
+  1–20 % above the optimum after 20 000 evaluations on a 40° cap of accelerometer
+  positions), so the re-opened intervals lie along the principal axes of the local
+  curvature of Σ r². The criterion (σ, eq. 7) and the min/mean/max halving rule are the
+  paper's; the search directions of the re-opened rounds are this implementation's.
 
 Everything is `lax` loops: jit-compiled, vmap-able over units, no Python loop over steps.
 """
@@ -56,54 +61,107 @@ def data_centre_radius(y, mask=None):
     return (hi + lo) / 2, (hi - lo) / 2
 
 
+def sphere_fit(y, mask=None):
+    """Centre and radius of the sphere through the positions (linear least squares on
+    |y|² = 2 c·y + k). Unlike the mid-range it finds the centre of data that cover only a
+    cap of the sphere."""
+    w = jnp.ones(y.shape[0], y.dtype) if mask is None else mask.astype(y.dtype)
+    c0, half = data_centre_radius(y, mask)
+    s = jnp.mean(half)
+    x = (y - c0) / s  # centred and scaled for conditioning
+    A = jnp.concatenate([2 * x, jnp.ones((y.shape[0], 1), y.dtype)], axis=1) * w[:, None]
+    sol, *_ = jnp.linalg.lstsq(A, jnp.sum(x * x, axis=1) * w)
+    c = sol[:3]
+    return c0 + s * c, s * jnp.sqrt(sol[3] + c @ c)
+
+
 def initial_intervals(y, reference, mask=None):
-    """(lo, hi), each (9,) in model units (angles in radians), from the data alone."""
-    centre, half = data_centre_radius(y, mask)
-    radius = jnp.mean(half)
-    sf0 = reference / half
+    """(lo, hi), each (9,) in model units (angles in radians), from the data alone: biases
+    around the centre of the sphere fitted to the data ± a quarter of its radius, scale
+    factors reference / radius ± 10 %, angles 0 ± 3°."""
+    centre, radius = sphere_fit(y, mask)
+    sf0 = jnp.full(3, reference / radius)
     k = jnp.concatenate([jnp.zeros(3), sf0, centre])
     w = jnp.concatenate([jnp.full(3, ANGLE_HALF_WIDTH), SF_HALF_WIDTH * sf0, jnp.full(3, BIAS_HALF_WIDTH * radius)])
     return k - w, k + w
 
 
-def search(y, reference, lo, hi, mask=None, *, rounds: int, sweeps: int, shrink: float, rtol: float = 1e-9):
-    """Run the search from intervals (lo, hi).
-
-    Returns `(vector, converged, sweeps_done, sigma_evaluations)`. `converged` means, for one
-    round (faithful), that every interval has closed to below `rtol` of its start; for
-    several rounds, that the last round lowered σ by less than `rtol` (relative)."""
-    sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
-    k0 = (lo + hi) / 2
-    w0 = (hi - lo) / 2
-    n = k0.shape[-1]
+def _halve(sig, k, d, w):
+    """One step of the paper's rule on the interval k ± w·d: σ at min, mean and max; the
+    mean moves half-way towards a winning end; the caller halves the width."""
     offsets = jnp.array([-1.0, 0.0, 1.0])
     moves = jnp.array([-0.5, 0.0, 0.5])
+    s = jax.vmap(sig)(k[None, :] + (offsets * w)[:, None] * d[None, :])
+    best = jnp.argmin(jnp.where(jnp.isnan(s), jnp.inf, s))
+    return k + moves[best] * w * d
+
+
+def faithful(y, reference, lo, hi, mask=None, *, sweeps: int, rtol: float = 1e-9):
+    """The search as printed: one interval per parameter, sweeps over the nine in order,
+    intervals only shrink. Returns `(vector, closed, sigma_evaluations)`."""
+    sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
+    k0, w0 = (lo + hi) / 2, (hi - lo) / 2
+    n = k0.shape[-1]
 
     def step(j, carry):
         k, w = carry
-        cand = k[None, :] + (offsets * w[j])[:, None] * jax.nn.one_hot(j, n, dtype=k.dtype)[None, :]
-        s = jax.vmap(sig)(cand)
-        s = jnp.where(jnp.isnan(s), jnp.inf, s)
-        best = jnp.argmin(s)
-        k = k.at[j].add(moves[best] * w[j])
-        w = w.at[j].multiply(0.5)
-        return k, w
+        k = _halve(sig, k, jax.nn.one_hot(j, n, dtype=k.dtype), w[j])
+        return k, w.at[j].multiply(0.5)
 
-    def sweep(_, carry):
-        return lax.fori_loop(0, n, step, carry)
+    k, w = lax.fori_loop(0, sweeps, lambda _, c: lax.fori_loop(0, n, step, c), (k0, w0))
+    closed = jnp.all(w <= rtol * w0) & jnp.all(jnp.isfinite(k))
+    return k, closed, 3 * n * sweeps
+
+
+def principal_directions(k, y, reference, mask=None):
+    """Search directions for the re-opened rounds: the principal axes of the Gauss–Newton
+    curvature of Σ r² at `k`, each scaled so that a unit step along it changes the local
+    quadratic model of Σ r² by one. (SVD of the Jacobian with the biases in units of |y|,
+    for conditioning; a direction the data do not determine is left out, i.e. zero.)"""
+    scale = jnp.concatenate([jnp.ones(6), jnp.full(3, reference)])
+    ok = jnp.ones(y.shape[0], bool) if mask is None else mask
+
+    def r(u):
+        return jnp.where(ok, model.residuals(model.from_vector(u * scale), y, reference), 0.0)
+
+    J = jax.jacfwd(r)(k / scale)
+    _, S, Vt = jnp.linalg.svd(J, full_matrices=False)
+    keep = S > 1e-12 * S[0]
+    return (Vt * scale[None, :]) * jnp.where(keep, 1.0 / jnp.where(keep, S, 1.0), 0.0)[:, None]
+
+
+def search(y, reference, lo, hi, mask=None, *, rounds: int, sweeps: int, shrink: float,
+           faithful_sweeps: int, rtol: float = 1e-9):
+    """The default mode: the faithful search within (lo, hi), then `rounds` rounds that
+    re-open the intervals around the estimate and halve them along the principal axes of
+    the local curvature (`principal_directions`), the initial width of round r being
+    ‖r(k)‖ · shrink^r (a step of ‖r‖ along a unit direction spans all of the reachable
+    decrease of Σ r²). Along principal axes the correlated parameters no longer make the
+    narrow valleys in which steps along single parameters zig-zag, so a few rounds reach the
+    least-squares optimum even on poorly conditioned data.
+
+    Returns `(vector, converged, sweeps_done, sigma_evaluations)`; `converged` means the
+    last round lowered σ by less than `rtol` (relative)."""
+    sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
+    ok = jnp.ones(y.shape[0], bool) if mask is None else mask
+    k, _, ev0 = faithful(y, reference, lo, hi, mask, sweeps=faithful_sweeps)
+    n = k.shape[-1]
 
     def one_round(r, carry):
-        k, _, s_prev, s_last = carry
-        w = w0 * shrink**r
-        k, w = lax.fori_loop(0, sweeps, sweep, (k, w))
-        return k, w, s_last, sig(k)
+        k, s_prev, s_last = carry
+        D = principal_directions(k, y, reference, mask)
+        res = jnp.where(ok, model.residuals(model.from_vector(k), y, reference), 0.0)
+        w = jnp.full(n, jnp.linalg.norm(res) * shrink**r)
 
-    s0 = sig(k0)
-    k, w, s_prev, s_last = lax.fori_loop(0, rounds, one_round, (k0, w0, s0, s0))
-    if rounds == 1:
-        converged = jnp.all(w <= rtol * w0)
-    else:
-        converged = (s_prev - s_last) <= rtol * s_prev
-    converged = converged & jnp.all(jnp.isfinite(k))
-    n_sweeps = rounds * sweeps
-    return k, converged, n_sweeps, 3 * n * n_sweeps
+        def step(j, c):
+            k, w = c
+            k = _halve(sig, k, D[j], w[j])
+            return k, w.at[j].multiply(0.5)
+
+        k, _ = lax.fori_loop(0, sweeps, lambda _, c: lax.fori_loop(0, n, step, c), (k, w))
+        return k, s_last, sig(k)
+
+    s0 = sig(k)
+    k, s_prev, s_last = lax.fori_loop(0, rounds, one_round, (k, s0, s0))
+    converged = ((s_prev - s_last) <= rtol * s_prev) & jnp.all(jnp.isfinite(k))
+    return k, converged, faithful_sweeps + rounds * sweeps, ev0 + 3 * n * rounds * sweeps
