@@ -11,19 +11,43 @@ def add_arguments(p):
     p.add_argument("file", metavar="FILE.csv")
     p.add_argument("--sensor", choices=("acc", "mag"), help="which columns to use (not needed for an x,y,z file)")
     p.add_argument("--reference", required=True, metavar="VALUE",
-                   help="the known magnitude |y| in the data's units (e.g. 1000 for mg, the local field in mG)")
+                   help="the known magnitude |y| in the data's units (e.g. 1000 for mg, the local field in mG), "
+                        "or igrf: the IGRF |F| at --lat/--lon/--alt-km/--date")
     p.add_argument("--method", default="lm", choices=METHODS)
     p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
     p.add_argument("--noise-sd", type=float, default=None, metavar="SD",
                    help="per-axis noise sd of one position's reading, for the Cramer-Rao bound (default: from the residuals)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
     p.add_argument("--json", metavar="OUT.json", help="write the calibration JSON")
+    from ..igrf import UNIT_CHOICES, add_place_arguments
+
+    add_place_arguments(p, "reference (--reference igrf)")
+    p.add_argument("--field-units", choices=UNIT_CHOICES, default=None,
+                   help="units of an x,y,z file's readings for --reference igrf (mag_* columns are mG)")
 
 
 def parse_reference(args, units):
-    """The reference magnitude from --reference (a plain number in the data's units)."""
+    """The reference magnitude from --reference: a plain number in the data's units, or
+    `igrf`, the IGRF |F| at --lat/--lon/--alt-km/--date converted to the data's units."""
+    from .. import igrf
     from ..io import InputError
 
+    if str(args.reference).strip().lower() == "igrf":
+        if units == "mg":
+            raise InputError("--reference igrf gives the magnetic field; an accelerometer's reference is 1 g "
+                             "(--reference 1000 for mg)")
+        field_units = units or getattr(args, "field_units", None)
+        if field_units is None:
+            raise InputError("--reference igrf with an x,y,z file: say the readings' units with --field-units "
+                             f"({', '.join(igrf.UNIT_CHOICES)})")
+        if units and getattr(args, "field_units", None) not in (None, units):
+            raise InputError(f"--field-units {args.field_units} contradicts the file's {units} columns")
+        f, text = igrf.field_from_args(args)
+        ref = f.magnitude(field_units)
+        print(f"reference from {text} = {ref:.6g} {field_units}")
+        return ref
+    if igrf.place_given(args):
+        raise InputError("--lat/--lon/--alt-km/--date set the IGRF reference: use them with --reference igrf")
     try:
         ref = float(args.reference)
     except ValueError:
