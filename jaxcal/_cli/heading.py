@@ -17,6 +17,26 @@ def add_arguments(p):
                    help="ned: vector form (default); paper: eqs. 2-3 and corrected eq. 4 (sensor x left, y forward, z down)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
     p.add_argument("--out", metavar="OUT.csv", help="output file (default: standard output)")
+    from ..igrf import add_place_arguments
+
+    add_place_arguments(p, "declination (instead of --declination)")
+
+
+def declination(args):
+    """--declination, else the IGRF declination at --lat/--lon/--alt-km/--date (reported on
+    stderr), else 0."""
+    import sys
+
+    from .. import igrf
+    from ..io import InputError
+
+    if igrf.place_given(args):
+        if args.declination is not None:
+            raise InputError("give --declination or --lat/--lon/--alt-km/--date (the IGRF declination), not both")
+        f, text = igrf.field_from_args(args)
+        print(f"jaxcal heading: declination from {text}", file=sys.stderr)
+        return f.declination_deg
+    return args.declination or 0.0
 
 
 def load_sensor_cal(path, sensor):
@@ -59,7 +79,7 @@ def run(args):
     conv = args.convention if args.axes is None else "ned"
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        pitch, roll, psi = attitude(acc, mag, axes=args.axes, convention=conv, declination_deg=args.declination or 0.0)
+        pitch, roll, psi = attitude(acc, mag, axes=args.axes, convention=conv, declination_deg=declination(args))
     for w in caught:
         print(f"jaxcal heading: warning: {w.message}", file=sys.stderr)
     if ids is not None and np.all(ids == np.round(ids)):
