@@ -140,3 +140,32 @@ def test_cli_place_options_checked(run_cli, args, match):
 def test_cli_igrf_is_not_an_accelerometer_reference(run_cli):
     code, _, err = run_cli("calibrate", data_file("adis16405_acc.csv"), "--sensor", "acc", "--reference", "igrf", *PLACE)
     assert code == 2 and "1 g" in err
+
+
+# --- jaxcal heading: the declination from the IGRF ------------------------------------
+
+@needs_ppigrf
+def test_cli_heading_declination_from_igrf(run_cli, tmp_path):
+    import numpy as np
+
+    sweep = data_file("adis16405_heading.csv")
+    dec = igrf.field(**PRAGUE).declination_deg
+    code, _, err = run_cli("heading", sweep, "--uncalibrated", *PLACE, "--out", tmp_path / "igrf.csv")
+    assert code == 0, err
+    assert "declination from IGRF-" in err and "3.09 deg E" in err
+    code, _, err = run_cli("heading", sweep, "--uncalibrated", "--declination", repr(dec), "--out", tmp_path / "num.csv")
+    assert code == 0, err
+    a = np.loadtxt(tmp_path / "igrf.csv", delimiter=",", skiprows=1)
+    b = np.loadtxt(tmp_path / "num.csv", delimiter=",", skiprows=1)
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_cli_heading_declination_given_twice_is_exit_2(run_cli):
+    code, _, err = run_cli("heading", data_file("adis16405_heading.csv"), "--uncalibrated", "--declination", "3", *PLACE)
+    assert code == 2 and "not both" in err
+
+
+def test_cli_heading_bad_date_is_exit_2(run_cli):
+    code, _, err = run_cli("heading", data_file("adis16405_heading.csv"), "--uncalibrated",
+                           "--lat", "50.1", "--lon", "14.39", "--date", "yesterday")
+    assert code == 2 and "YYYY-MM-DD" in err
