@@ -32,4 +32,7 @@ def enable_compilation_cache() -> str | None:
     jax.config.update("jax_compilation_cache_dir", d)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    from . import _aot
+
+    _aot.activate(d)
     return d

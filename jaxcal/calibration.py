@@ -11,16 +11,19 @@ adds σ/RMSE before and after, diagnostics and the Cramér–Rao bound.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from . import diagnostics as dg
 from . import model
 from .io import calibration_record
-from .solvers import METHODS, STATUS, Settings, solve
+from . import _aot
+from .solvers import METHODS, STATUS, Settings, Solved, solve
 
 _REASONS = {
     "converged": "converged",
@@ -119,19 +122,17 @@ def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str =
         from .thinshell import initial_intervals
 
         lo, hi = _intervals_from_dict(intervals, *initial_intervals(jnp.asarray(y), reference))
-    init_v = None if init is None else model.to_vector(init)
-    out = solve(y, reference, None, init_v, lo, hi, method=method, settings=settings)
-    v = jnp.asarray(out.vector)
+    if noise_sd is not None and not (noise_sd > 0 and math.isfinite(noise_sd)):
+        raise ValueError(f"noise_sd must be a positive number, got {noise_sd}")
+    init_v = None if init is None else np.asarray(model.to_vector(init))
+    out, sm = _fit(y, reference, jnp.nan if noise_sd is None else float(noise_sd), init_v, lo, hi, method, settings)
+    v = np.asarray(out.vector)
     status = STATUS[int(out.status)]
     if method == "thinshell":
         reason = _THINSHELL_REASONS.get((thinshell_mode, status), _REASONS[status])
     else:
         reason = _REASONS[status]
     converged = status == "converged"
-    if noise_sd is not None and not (noise_sd > 0 and math.isfinite(noise_sd)):
-        raise ValueError(f"noise_sd must be a positive number, got {noise_sd}")
-    sm = {k: np.asarray(x) for k, x in dg.summary(v, jnp.asarray(y), reference, None,
-                                                   jnp.nan if noise_sd is None else noise_sd).items()}
     finite = bool(np.all(np.isfinite(np.asarray(v))))
     noise = float(sm["noise_sd"])
     crb = {k: (x if math.isfinite(x) else None) for k, x in dg.sd_to_dict(sm["crb_sd"]).items()}
@@ -168,3 +169,30 @@ def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str =
         crb_sd=crb, diagnostics=diagnostics,
     )
 
+
+
+@functools.lru_cache(maxsize=None)
+def _core(method, settings, has_init, has_intervals):
+    """solve + summary as one jitted program (one trace, one compile), returning a flat
+    tuple of arrays (what `_aot` can export)."""
+
+    def core(y, reference, noise_sd, *extra):
+        it = iter(extra)
+        i = next(it) if has_init else None
+        lo, hi = (next(it), next(it)) if has_intervals else (None, None)
+        out = solve(y, reference, None, i, lo, hi, method=method, settings=settings)
+        sm = dg.summary(out.vector, y, reference, None, noise_sd)
+        return tuple(out) + tuple(sm[k] for k in dg.SUMMARY_KEYS)
+
+    return jax.jit(core)
+
+
+def _fit(y, reference, noise_sd, init, lo, hi, method, settings):
+    """Run `_core`, through the CLI's export cache (`_aot`) when that is active. Returns
+    (Solved, summary dict of numpy arrays)."""
+    static = (method, settings, init is not None, lo is not None)
+    extra = tuple(a for a in (init, lo, hi) if a is not None)
+    args = (jnp.asarray(y), jnp.asarray(reference, dtype=float), jnp.asarray(noise_sd, dtype=float)) + extra
+    leaves = [np.asarray(x) for x in _aot.call("calibrate", _core(*static), args, static=static)]
+    n = len(Solved._fields)
+    return Solved(*leaves[:n]), dict(zip(dg.SUMMARY_KEYS, leaves[n:]))

@@ -152,7 +152,9 @@ def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS) -> np.ndar
             f"median |y| of the data is {med:.6g} but the reference is {reference:.6g} "
             f"(more than {REFERENCE_TOLERANCE:.0%} apart){hint}: give the reference in the data's units"
         )
-    pl = float(planarity(jnp.asarray(y)))
+    c = y - y.mean(axis=0)
+    sv = np.linalg.svd(c, compute_uv=False)  # numpy: the host check must not compile anything
+    pl = float(sv[-1] / sv[0])
     if pl < PLANARITY_LIMIT:
         raise InputError(
             f"all positions lie on one plane or one cone (singular value ratio {pl:.2g}): the nine "
@@ -167,6 +169,11 @@ def coverage_report(counts) -> tuple[bool, str]:
     ok = bool((counts >= MIN_PER_QUADRANT).all())
     txt = "; ".join(f"{a}: {'/'.join(str(int(c)) for c in row)}" for a, row in zip("xyz", counts))
     return ok, txt
+
+
+#: The keys of `summary`, in a fixed order.
+SUMMARY_KEYS = ("sigma_before", "sigma_after", "rmse_before", "rmse_after", "residuals", "noise_sd_estimate",
+                "noise_sd", "crb_sd", "condition_number", "coverage_before", "coverage_after", "planarity")
 
 
 @jax.jit

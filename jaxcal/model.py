@@ -24,6 +24,7 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, Float
 
 from . import _config  # noqa: F401  (float64 for all calibration work)
@@ -73,13 +74,16 @@ def to_vector(params: Params) -> Float[Array, "... 9"]:
 
 def from_vector(v: Float[Array, "... 9"]) -> Params:
     """Inverse of `to_vector`."""
-    v = jnp.asarray(v, dtype=float)
+    # Host arrays are sliced on the host: eager JAX slicing would compile an op per call.
+    v = np.asarray(v, dtype=float) if isinstance(v, (np.ndarray, list, tuple)) else jnp.asarray(v, dtype=float)
     return Params(v[..., 0], v[..., 1], v[..., 2], v[..., 3:6], v[..., 6:9])
 
 
 def to_dict(params: Params) -> dict[str, float]:
     """The `params` object of the calibration JSON (angles in degrees), for one unit."""
-    v = [float(x) for x in jnp.ravel(to_vector(params))]
+    leaves = [np.asarray(params.alpha_yx), np.asarray(params.alpha_zx), np.asarray(params.alpha_zy),
+              np.asarray(params.sf), np.asarray(params.bias)]
+    v = [float(x) for x in np.concatenate([np.ravel(x) for x in leaves])]
     if len(v) != 9:
         raise ValueError("to_dict takes the parameters of one unit; index a batch first")
     v[:3] = [math.degrees(a) for a in v[:3]]
@@ -94,7 +98,7 @@ def from_dict(d: dict) -> Params:
         raise KeyError(f"calibration parameters lack {', '.join(missing)}")
     v = [float(d[k]) for k in PARAM_KEYS]
     v[:3] = [math.radians(a) for a in v[:3]]
-    return from_vector(jnp.asarray(v))
+    return from_vector(np.asarray(v))
 
 
 def matrix(params: Params) -> Float[Array, "... 3 3"]:

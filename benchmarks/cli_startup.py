@@ -1,0 +1,55 @@
+"""Wall time of `jaxcal calibrate` on a 36-position file, cold and with a warm cache.
+
+    python benchmarks/cli_startup.py [--repeat 5]
+
+Cold: an empty cache directory (JAX traces, lowers and compiles). Warm: the same command
+again, with JAX's persistent compilation cache and jaxcal's export cache filled (the CLI
+enables both by default in the user cache directory). The floor is the time to start
+Python and import jax, measured in the same run. Goal: warm <= 2 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+
+def timed(cmd, env):
+    t0 = time.perf_counter()
+    subprocess.run(cmd, env=env, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return time.perf_counter() - t0
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--method", default="lm")
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as d:
+        csv = os.path.join(d, "acc.csv")
+        env = dict(os.environ, JAXCAL_CACHE_DIR=os.path.join(d, "cache"))
+        subprocess.run([sys.executable, "-m", "jaxcal", "simulate", "--sensor", "acc", "--seed", "1", "--out", csv],
+                       env=env, check=True, stdout=subprocess.DEVNULL)
+        cmd = [sys.executable, "-m", "jaxcal", "calibrate", csv, "--reference", "1000", "--method", a.method,
+               "--json", os.path.join(d, "out.json")]
+        floor = [timed([sys.executable, "-c", "import jax, jax.numpy"], env) for _ in range(a.repeat)]
+        cold = []
+        for i in range(a.repeat):
+            env_i = dict(env, JAXCAL_CACHE_DIR=os.path.join(d, f"cold{i}"))
+            cold.append(timed(cmd, env_i))
+        timed(cmd, env)  # fill the cache
+        warm = [timed(cmd, env) for _ in range(a.repeat)]
+    med = statistics.median
+    print(f"jaxcal calibrate --method {a.method}, 36 positions, median of {a.repeat} runs:")
+    print(f"  python + import jax (floor): {med(floor):6.2f} s")
+    print(f"  cold (empty caches):         {med(cold):6.2f} s   ({med(cold) / med(floor):.2f}x floor)")
+    print(f"  warm (caches filled):        {med(warm):6.2f} s   ({med(warm) / med(floor):.2f}x floor; goal <= 2 s)")
+
+
+if __name__ == "__main__":
+    main()
