@@ -47,8 +47,8 @@ class Settings:
     `faithful_sweeps` sweeps of the printed search (both modes), then in `default` mode
     `rounds` re-opened rounds of `sweeps` sweeps, widths × `shrink` per round."""
 
-    rtol: float = 1e-10
-    atol: float = 1e-12
+    rtol: float = 1e-8
+    atol: float = 1e-10
     max_steps: int = 256
     thinshell_mode: str = "default"
     rounds: int = 8
