@@ -17,6 +17,7 @@ def add_arguments(p):
     p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
     p.add_argument("--noise-sd", type=float, default=None, metavar="SD",
                    help="per-axis noise sd of one position's reading, for the Cramer-Rao bound (default: from the residuals)")
+    p.add_argument("--max-steps", type=int, default=256, help="step limit of the iterative solvers (default 256)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
     p.add_argument("--json", metavar="OUT.json", help="write the calibration JSON")
     from ..igrf import UNIT_CHOICES, add_place_arguments
@@ -61,15 +62,19 @@ def run(args):
 
     from .. import model
     from ..calibration import calibrate
-    from ..io import read_positions, save_json
+    from ..io import InputError, read_positions, save_json
+    from ..solvers import Settings
 
     pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid)
     if pos.dropped:
         print(f"jaxcal calibrate: skipped {pos.dropped} invalid row(s)", file=sys.stderr)
     ref = parse_reference(args, pos.units)
+    if args.max_steps < 1:
+        raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = calibrate(pos.xyz, ref, method=args.method, thinshell_mode=args.thinshell_mode, noise_sd=args.noise_sd)
+        res = calibrate(pos.xyz, ref, method=args.method, thinshell_mode=args.thinshell_mode, noise_sd=args.noise_sd,
+                        settings=Settings(max_steps=args.max_steps))
     for w in caught:
         print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
     u = pos.units or "units"
