@@ -1,10 +1,74 @@
-HELP = "posterior (not there yet)"
+HELP = "posterior of the nine calibration parameters (emcee, or the Laplace approximation)"
+DESCRIPTION = """Sample the posterior of the nine sensor-error-model parameters and the noise sd of one
+sensor's static positions (emcee, walkers started around the least-squares optimum), or with
+--method laplace take the Laplace approximation only (milliseconds; the sampler fields of the
+JSON are null). --json writes the jaxcal.posterior JSON (mean, sd, q025, q500, q975 of every
+parameter, the Laplace sd beside them, acceptance fraction, autocorrelation times, effective
+samples); --samples writes the samples (NPZ, JSON units, angles in degrees; read by
+jaxcal heading --acc-posterior/--mag-posterior); --plot draws a corner plot (matplotlib).
+--noise-sd fixes the per-axis noise sd of one position (a mean of K samples: the per-sample
+sd / sqrt(K)); by default it is estimated with the parameters."""
 
 
 def add_arguments(p):
-    pass
+    p.add_argument("file", metavar="FILE.csv")
+    p.add_argument("--sensor", required=True, choices=("acc", "mag"), help="which sensor's columns to use")
+    p.add_argument("--reference", required=True, metavar="VALUE",
+                   help="the known magnitude |y| in the data's units (e.g. 1000 for mg, the local field in mG)")
+    p.add_argument("--walkers", type=int, default=32, metavar="W", help="emcee walkers (default 32; at least 2 x parameters)")
+    p.add_argument("--steps", type=int, default=5000, metavar="N", help="steps per walker (default 5000)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="random seed (default 0)")
+    p.add_argument("--noise-sd", type=float, default=None, metavar="SD",
+                   help="fix the per-axis noise sd of one position (default: estimated)")
+    p.add_argument("--method", choices=("mcmc", "laplace"), default="mcmc",
+                   help="mcmc: emcee (default); laplace: the Laplace approximation only")
+    p.add_argument("--json", required=True, metavar="OUT.json", help="write the posterior JSON")
+    p.add_argument("--samples", metavar="OUT.npz", help="write the samples (NPZ, JSON units)")
+    p.add_argument("--plot", metavar="corner.png", help="write a corner plot (needs matplotlib)")
 
 
 def run(args):
-    print("jaxcal posterior: not there yet")
+    import importlib.util
+    import sys
+    import warnings
+
+    from ..io import InputError, read_positions, save_json
+    from ..model import PARAM_KEYS
+    from ..posterior import corner_plot, posterior
+    from .calibrate import parse_reference
+
+    if args.plot and importlib.util.find_spec("matplotlib") is None:
+        raise InputError("--plot needs matplotlib: pip install 'jaxcal[plot]' (or leave out --plot)")
+    pos = read_positions(args.file, args.sensor)
+    ref = parse_reference(args, pos.units)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        post = posterior(pos.xyz, ref, method=args.method, noise_sd=args.noise_sd, walkers=args.walkers,
+                         steps=args.steps, seed=args.seed, sensor=pos.sensor, units=pos.units)
+    for w in caught:
+        print(f"jaxcal posterior: warning: {w.message}", file=sys.stderr)
+    s = post.summary
+    u = pos.units or "units"
+    print(f"{pos.path}: {len(pos.xyz)} positions, sensor {pos.sensor}, reference {ref:g} {u}, method {args.method}")
+    print(f"  {'parameter':<13} {'mean':>12} {'sd':>10} {'95% interval':>27} {'Laplace sd':>10}")
+    for k in PARAM_KEYS:
+        e = s["params"][k]
+        print(f"  {k:<13} {e['mean']:>12.6g} {e['sd']:>10.3g} [{e['q025']:>12.6g}, {e['q975']:>12.6g}] {s['laplace_sd'][k]:>10.3g}")
+    n = s["noise_sd"]
+    print(f"  {'noise_sd':<13} {n['mean']:>12.4g} {n['sd']:>10.3g} [{n['q025']:>12.4g}, {n['q975']:>12.4g}] {u}"
+          + (" (fixed)" if args.noise_sd is not None else ""))
+    if s["acceptance_fraction"] is not None:
+        tau = max(s["autocorr_time"].values())
+        print(f"  {s['walkers']} walkers x {s['steps']} steps: acceptance {s['acceptance_fraction']:.3f}, "
+              f"tau max {tau:.1f} steps, {s['n_effective']} effective samples")
+    save_json(args.json, s)
+    print(f"wrote {args.json}")
+    if args.samples:
+        post.save_npz(args.samples)
+        print(f"wrote {args.samples}")
+    if args.plot:
+        keys = PARAM_KEYS + (("noise_sd",) if args.noise_sd is None else ())
+        corner_plot(post.samples[:, : len(keys)], args.plot, keys=keys,
+                    title=f"{pos.sensor} posterior ({args.method})")
+        print(f"wrote {args.plot}")
     return 0
