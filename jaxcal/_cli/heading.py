@@ -17,6 +17,8 @@ def add_arguments(p):
                    help="ned: vector form (default); paper: eqs. 2-3 and corrected eq. 4 (sensor x left, y forward, z down)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
     p.add_argument("--out", metavar="OUT.csv", help="output file (default: standard output)")
+    p.add_argument("--acc-posterior", metavar="A.npz", help="accelerometer posterior samples (jaxcal posterior --samples): adds heading_sd_deg, heading_q025_deg, heading_q975_deg")
+    p.add_argument("--mag-posterior", metavar="M.npz", help="magnetometer posterior samples (with --acc-posterior)")
     from ..igrf import add_place_arguments
 
     add_place_arguments(p, "declination (instead of --declination)")
@@ -70,6 +72,7 @@ def run(args):
         which = "accelerometer" if not args.acc_cal else "magnetometer"
         print(f"jaxcal heading: warning: no {which} calibration given; its raw readings are used", file=sys.stderr)
     acc, mag, ids, dropped = read_pairs(args.file, drop_invalid=args.drop_invalid)
+    raw = (acc, mag)  # the posterior samples are SEMs of the raw readings
     if dropped:
         print(f"jaxcal heading: {dropped} invalid row(s) left out (NaN rows, or out of their position means)", file=sys.stderr)
     if args.acc_cal:
@@ -77,14 +80,18 @@ def run(args):
     if args.mag_cal:
         mag = np.asarray(model.apply(load_sensor_cal(args.mag_cal, "mag"), mag))
     conv = args.convention if args.axes is None else "ned"
+    decl = declination(args)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        pitch, roll, psi = attitude(acc, mag, axes=args.axes, convention=conv, declination_deg=declination(args))
+        pitch, roll, psi = attitude(acc, mag, axes=args.axes, convention=conv, declination_deg=decl)
     for w in caught:
         print(f"jaxcal heading: warning: {w.message}", file=sys.stderr)
     if ids is not None and np.all(ids == np.round(ids)):
         ids = ids.astype(np.int64)  # position 3 comes back as 3, not 3.0 (ids are read as floats)
     cols = {"position": ids} if ids is not None else {}
     cols.update({"pitch_deg": pitch, "roll_deg": roll, "heading_deg": psi})
+    from ..posterior import heading_columns
+
+    cols.update(heading_columns(args, *raw, declination_deg=decl))  # {} without --*-posterior
     write_csv(args.out or sys.stdout, cols)
     return 0
