@@ -7,6 +7,7 @@ float64 (`jax_enable_x64` is switched on when jaxcal is imported).
 
 from importlib.metadata import PackageNotFoundError, version
 
+from . import igrf as igrf
 from . import model as model
 from .calibration import Calibration as Calibration
 from .calibration import calibrate as calibrate
@@ -16,6 +17,10 @@ from .io import InputError as InputError
 from .io import load_calibration as load_calibration
 from .io import read_positions as read_positions
 from .model import Params as Params
+from .posterior import Posterior as Posterior
+from .posterior import Prior as Prior
+from .posterior import laplace_batch as laplace_batch
+from .posterior import posterior as posterior
 from .simulator import simulate as simulate
 from .solvers import METHODS as METHODS
 from .solvers import Settings as Settings
