@@ -106,6 +106,9 @@ BITS = np.array([14, 14, 14, 14, 14, 14, 14, 14, 14, 14, 12, 12])
 #: Which burst words are two's complement (supply and aux are unsigned).
 SIGNED = np.array([False] + [True] * 9 + [True, False])
 MASKS = (1 << BITS) - 1
+#: The data range of each burst word's code.
+CODE_MIN = np.where(SIGNED, -(1 << (BITS - 1)), 0)
+CODE_MAX = np.where(SIGNED, (1 << (BITS - 1)) - 1, MASKS)
 
 # --- scales ------------------------------------------------------------------------------
 
@@ -304,25 +307,30 @@ def decode_burst(words, *, gyro_range: int = 300) -> Burst:
     return Burst(**_physical(codes, gyro_range), codes=codes, nd=(w & ND_BIT) != 0, ea=(w & EA_BIT) != 0)
 
 
-def decode_codes(codes, *, gyro_range: int = 300) -> Burst:
-    """Decode data codes whose flag bits were already stripped (…, 12, burst order).
+def words_from_codes(codes) -> np.ndarray:
+    """Data codes whose flag bits were stripped (…, 12, burst order) → words with the
+    flags clear (uint16).
 
     Both storage forms of public logs are accepted and mean the same thing: unsigned
     two's-complement codes (0..16383 for 14-bit words, 16383 = −1) and already sign-extended
-    values (−8192..8191). A value outside both ranges is an error."""
+    values (−8192..8191). A value outside both ranges raises `ValueError` naming it."""
     c = np.asarray(codes)
     _check_last_axis(c, "codes")
     c = c.astype(np.int64)
-    lo = np.where(SIGNED, -(1 << (BITS - 1)), 0)
-    bad = (c < lo) | (c > MASKS)
+    bad = (c < CODE_MIN) | (c > MASKS)
     if bad.any():
         idx = np.argwhere(bad)[0]
         k = idx[-1]
         raise ValueError(
             f"{BURST_NAMES[k]} code {int(c[tuple(idx)])} is outside the {BITS[k]}-bit range "
-            f"{int(lo[k])}..{int(MASKS[k])}"
+            f"{int(CODE_MIN[k])}..{int(MASKS[k])}"
         )
-    return decode_burst(c & MASKS, gyro_range=gyro_range)
+    return (c & MASKS).astype(np.uint16)
+
+
+def decode_codes(codes, *, gyro_range: int = 300) -> Burst:
+    """Decode data codes whose flag bits were already stripped (see `words_from_codes`)."""
+    return decode_burst(words_from_codes(codes), gyro_range=gyro_range)
 
 
 # --- encoding (the emulator's side) ------------------------------------------------------
@@ -344,9 +352,7 @@ def encode_burst(*, supply_v, gyro, acc, mag, temp_c, aux_v, gyro_range: int = 3
     lsb[..., 7:10] = np.asarray(mag, dtype=float) / MAG_MG_PER_LSB
     lsb[..., 10] = (np.asarray(temp_c, dtype=float) - TEMP_C_AT_ZERO) / TEMP_C_PER_LSB
     lsb[..., 11] = np.asarray(aux_v, dtype=float) / AUX_V_PER_LSB
-    lo = np.where(SIGNED, -(1 << (BITS - 1)), 0)
-    hi = np.where(SIGNED, (1 << (BITS - 1)) - 1, MASKS)
-    codes = np.clip(np.rint(lsb), lo, hi).astype(np.int64)
+    codes = np.clip(np.rint(lsb), CODE_MIN, CODE_MAX).astype(np.int64)
     words = codes & MASKS
     words = words | np.where(np.broadcast_to(nd, words.shape), ND_BIT, 0)
     words = words | np.where(np.broadcast_to(ea, words.shape), EA_BIT, 0)

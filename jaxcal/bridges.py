@@ -237,22 +237,18 @@ class FrameParser:
 
 _SPLIT = re.compile(rb"[,\s]+")
 _MAX_LINE = 4096
-_LO = np.where(adis.SIGNED, -(1 << (adis.BITS - 1)), 0)
 
 
 def parse_ascii_line(line: bytes) -> np.ndarray | None:
     """12 integers in burst order → (12,) uint16 words (flags clear), or None if the line
-    is not 12 integers within their registers' ranges."""
+    is not 12 integers within their registers' ranges (`adis16405.words_from_codes`)."""
     fields = _SPLIT.split(line.strip())
     if len(fields) != adis.BURST_WORDS:
         return None
     try:
-        values = np.array([int(f) for f in fields], dtype=np.int64)
+        return adis.words_from_codes([int(f) for f in fields])
     except ValueError:
         return None
-    if ((values < _LO) | (values > adis.MASKS)).any():
-        return None
-    return (values & adis.MASKS).astype(np.uint16)
 
 
 # --- ports -------------------------------------------------------------------------------

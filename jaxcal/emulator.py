@@ -63,6 +63,7 @@ from . import adis16405 as adis
 from . import model
 from .bridges import BRIDGES, pack_frame
 
+_JUNK = np.frombuffer(bytes(b for b in range(33, 127) if b not in b",-0123456789"), dtype=np.uint8)
 FAULTS = ("garbage", "drop", "crc", "skip", "ea", "disconnect", "silence")
 _FAULT_BRIDGES = {"garbage": ("stream", "ascii"), "drop": ("stream", "ascii"), "crc": ("stream",),
                   "skip": ("stream", "ascii"), "ea": ("stream", "usb-iss"),
@@ -403,7 +404,7 @@ class Emulator:
         except BaseException as e:  # kept for the test to see; the thread must not die silently
             self.error = e
         finally:
-            if self.at_end == "close" or self.error is not None:
+            if self.error is not None:
                 self._close()
 
     # -- pty helpers
@@ -470,33 +471,33 @@ class Emulator:
         return True
 
     # -- stream and ascii
-    def _encode(self, k: int, index: int, words: np.ndarray, diag: int) -> bytes:
+    def _t_us(self, k: int) -> int:
+        return round(k * 1e6 / self.session.rate)
+
+    def _encode(self, k: int, words: np.ndarray, diag: int) -> bytes:
         if self.bridge == "stream":
-            t_us = round(k * 1e6 / self.session.rate)
-            return pack_frame(k, t_us, diag, words.astype(">u2").tobytes())
+            return pack_frame(k, self._t_us(k), diag, words.astype(">u2").tobytes())
         codes = adis.burst_codes(words)
         if self.ascii_unsigned:
             codes = codes & adis.MASKS
         return (self.ascii_sep.join(str(int(c)) for c in codes) + "\n").encode()
 
     def _frame(self, k: int, index: int, faults: list[Fault]):
-        """Bytes for sample `k` (session index `index`) with its faults, and its log entry.
-        Returns (bytes, SentFrame or None, stop): stop is 'disconnect' or 'silence'."""
+        """Bytes for sample `k` (session index `index`) with its faults, and its log entry."""
         words = self.session.words(self.gyro_range)[index].copy()
-        diag, pre, intact, kind, stop = 0, b"", True, None, None
+        diag, pre, intact, kind = 0, b"", True, None
         for f in faults:
             if f.kind == "ea":
                 diag = 0x0001 if f.arg is None else int(f.arg)
                 words |= adis.EA_BIT
         if self.bridge == "ascii":
             words = words & adis.MASKS  # a line carries no flags
-        data = self._encode(k, index, words, diag)
+        data = self._encode(k, words, diag)
         for f in faults:
             if f.kind == "garbage":
                 n = 17 if f.arg is None else int(f.arg)
-                if self.bridge == "ascii":
-                    pre += bytes(self.rng.choice(np.array([b for b in range(33, 127) if b not in b",-0123456789"]),
-                                                 n).astype(np.uint8)) + b"\n"
+                if self.bridge == "ascii":  # a line of junk that cannot pass for numbers
+                    pre += bytes(self.rng.choice(_JUNK, n)) + b"\n"
                 else:
                     pre += self.rng.integers(0, 256, n, dtype=np.uint8).tobytes()
             elif f.kind == "drop":
@@ -505,15 +506,12 @@ class Emulator:
                 intact, kind = False, "drop"
             elif f.kind == "crc":
                 b = bytearray(data)
-                b[12] ^= 0x01
+                b[12] ^= 0x01  # a burst byte, after the CRC was computed
                 data, intact, kind = bytes(b), False, "crc"
-            elif f.kind in ("disconnect", "silence"):
-                stop = f.kind
         if self._merge_next and intact:
             intact, kind = False, "merged"  # the line before lost its end of line
         self._merge_next = self.bridge == "ascii" and kind == "drop"
-        t_us = round(k * 1e6 / self.session.rate)
-        return pre + data, SentFrame(index, k, t_us, diag, words, intact, kind), stop
+        return pre + data, SentFrame(index, k, self._t_us(k), diag, words, intact, kind)
 
     def _serve_stream(self):
         if not self._wait_client():
@@ -544,10 +542,10 @@ class Emulator:
                 if skip:
                     skip -= 1
                     w = self.session.words(self.gyro_range)[k % n]
-                    log.append(SentFrame(k % n, k, round(k * 1e6 / self.session.rate), 0, w, False, "skip"))
+                    log.append(SentFrame(k % n, k, self._t_us(k), 0, w, False, "skip"))
                     k += 1
                     continue
-                data, entry, _ = self._frame(k, k % n, faults)
+                data, entry = self._frame(k, k % n, faults)
                 chunk.append(data)
                 log.append(entry)
                 k += 1

@@ -23,13 +23,9 @@ defaults (3 °/s, 30 mg) sit at about 3× the data-sheet output noise without fi
 (0.9 °/s, 9 mg rms), so noise alone does not break stillness while any hand or rig motion
 does. (A rotation at a constant slow rate is not caught; nor is it by the paper's method.)
 
-**Coverage** (the paper's rule: >= 3 positions per quadrant per axis): for each body
-axis a, the positions whose measured vector lies within 15° of the plane normal to a count
-for a (a sweep about a keeps the vector in that plane; 15° leaves room for placement by
-hand); their direction in that plane falls in one of four quadrants centred on the two
-other axes (+i, +j, −i, −j). The quadrants are centred on the axes, not bounded by them,
-so that positions of a 30°-step protocol never sit on a boundary. A position can count for
-two axes: level (vector along z) lies in the planes of both x and y.
+**Coverage** (the paper's rule: >= 3 positions per quadrant per axis) is counted by
+`jaxcal.diagnostics.coverage`, the same count `jaxcal calibrate` checks afterwards, on the
+raw position means (the ADIS16405's biases are small against 1 g and the Earth's field).
 """
 
 from __future__ import annotations
@@ -49,8 +45,6 @@ RECORD_COLUMNS = ("t", "seq", "supply_v", "gyro_x", "gyro_y", "gyro_z", "acc_x",
                   "mag_x", "mag_y", "mag_z", "temp_c", "aux_v", "nd", "ea", "diag")
 POSITION_COLUMNS = ("position", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "gyro_x", "gyro_y",
                     "gyro_z", "temp_c", "samples", "acc_sd", "gyro_sd", "t_start", "t_end")
-PAPER_RULE = 3  # positions per quadrant per axis
-COVERAGE_TOLERANCE_DEG = 15.0  # how far out of an axis' plane a position still counts for it
 # t with microseconds; physical values to 10 significant digits, which is every digit of
 # code × scale (and drops the binary representation noise such as -60.300000000000004)
 _ROW = "%.6f,%d," + ",".join(["%.10g"] * 12) + ",%d,%d,%d\n"
@@ -99,26 +93,26 @@ def protocol_steps(spec) -> list[str]:
 
 
 def coverage(vectors) -> np.ndarray:
-    """(3, 4) counts: positions per quadrant about the x, y and z axes (see the module
-    docstring); quadrant q is centred on +i, +j, −i, −j for q = 0..3."""
+    """(3, 4) positions per quadrant per axis of raw position means (`diagnostics.coverage`)."""
+    from .diagnostics import coverage as count
+
     v = np.asarray(vectors, dtype=float).reshape(-1, 3)
-    counts = np.zeros((3, 4), dtype=int)
-    if not len(v):
-        return counts
-    u = v / np.linalg.norm(v, axis=1, keepdims=True)
-    for a, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
-        near = np.abs(u[:, a]) <= math.sin(math.radians(COVERAGE_TOLERANCE_DEG))
-        ang = np.degrees(np.arctan2(u[near, j], u[near, i]))
-        q = np.floor((ang + 45.0) / 90.0).astype(int) % 4
-        counts[a] = np.bincount(q, minlength=4)
-    return counts
+    # padded to a multiple of 64 rows (masked out): JAX then compiles once per session, not
+    # once for every new number of positions (~0.6 s each)
+    size = 64 * (len(v) // 64 + 1)
+    padded = np.zeros((size, 3))
+    padded[:len(v)] = v
+    return np.asarray(count(padded, np.arange(size) < len(v)), dtype=int)
 
 
 def format_coverage(counts: np.ndarray, sensor: str) -> str:
-    short = int(np.maximum(0, PAPER_RULE - counts).sum())
-    cells = " | ".join(f"{a} " + " ".join(str(c) for c in row) for a, row in zip("xyz", counts))
-    verdict = "rule met" if short == 0 else f"{short} more needed"
-    return f"coverage {sensor} (positions per quadrant about x | y | z, the paper asks >= {PAPER_RULE}): {cells} — {verdict}"
+    from .diagnostics import MIN_PER_QUADRANT, coverage_report
+
+    met, cells = coverage_report(counts)
+    short = int(np.maximum(0, MIN_PER_QUADRANT - np.asarray(counts)).sum())
+    verdict = "rule met" if met else f"{short} more needed"
+    return (f"coverage {sensor} (positions per quadrant per axis, the paper asks >= {MIN_PER_QUADRANT}): "
+            f"{cells} — {verdict}")
 
 
 # --- stillness ---------------------------------------------------------------------------
@@ -180,7 +174,7 @@ def check_record_args(out, count: int | None, duration: float | None) -> None:
 class RecordResult:
     rows: int
     seconds: float
-    stopped_by: str  # 'count', 'duration', or the error / interrupt that ended it
+    stopped_by: str  # 'count' or 'duration'; '' while running or when an error / Ctrl-C ended it
 
 
 def record(bridge, out, *, count: int | None = None, duration: float | None = None,
@@ -191,8 +185,7 @@ def record(bridge, out, *, count: int | None = None, duration: float | None = No
     caller can report what was saved."""
     check_record_args(out, count, duration)
     res = result if result is not None else RecordResult(0, 0.0, "")
-    t0 = time.monotonic()
-    last_sync = t0
+    t0 = last_sync = time.monotonic()
     with open(out, "w", newline="") as f:
         f.write(",".join(RECORD_COLUMNS) + "\n")
         f.flush()
@@ -208,10 +201,11 @@ def record(bridge, out, *, count: int | None = None, duration: float | None = No
             f.write(format_rows(batch, burst))
             f.flush()  # rows reach the OS as they arrive: a crash loses nothing written
             res.rows += len(batch)
-            res.seconds = time.monotonic() - t0
-            if res.seconds - (last_sync - t0) >= 1.0:  # and the disk, once a second
+            now = time.monotonic()
+            res.seconds = now - t0
+            if now - last_sync >= 1.0:  # and the disk, once a second
                 _fsync(f)
-                last_sync = time.monotonic()
+                last_sync = now
         _fsync(f)
     res.seconds = time.monotonic() - t0
     return res
@@ -227,17 +221,12 @@ class CaptureResult:
     coverage: dict  # sensor → (3, 4) counts
 
 
-class _Stopped(Exception):
-    pass
-
-
 def _position_row(index: int, t, gyro, acc, mag, temp) -> dict:
     return {"position": index, **{f"acc_{a}": v for a, v in zip("xyz", acc.mean(axis=0))},
             **{f"mag_{a}": v for a, v in zip("xyz", mag.mean(axis=0))},
             **{f"gyro_{a}": v for a, v in zip("xyz", gyro.mean(axis=0))},
             "temp_c": float(np.mean(temp)), "samples": len(acc),
-            "acc_sd": float(acc.std(axis=0, ddof=1).max()) if len(acc) > 1 else 0.0,
-            "gyro_sd": float(gyro.std(axis=0, ddof=1).max()) if len(gyro) > 1 else 0.0,
+            "acc_sd": float(acc.std(axis=0, ddof=1).max()), "gyro_sd": float(gyro.std(axis=0, ddof=1).max()),
             "t_start": float(t[0]), "t_end": float(t[-1])}
 
 
@@ -315,10 +304,11 @@ def _wait_still(bridge, n: int, crit: Stillness, need_motion: bool, timeout: flo
             elif ok.any():
                 i = int(np.argmax(ok))
                 return tuple(buf[k][i:i + n] for k in _KEYS), {k: v[i + n:] for k, v in buf.items()}
-            score = np.maximum(g / crit.gyro_sd, a / crit.acc_sd)
-            j = int(np.argmin(score))
-            if score[j] < max(quietest[0] / crit.gyro_sd, quietest[1] / crit.acc_sd):
-                quietest = (float(g[j]), float(a[j]))
+            if moved:  # the quietest window since the motion, for the message if it never settles
+                score = np.maximum(g / crit.gyro_sd, a / crit.acc_sd)
+                j = int(np.argmin(score))
+                if score[j] < max(quietest[0] / crit.gyro_sd, quietest[1] / crit.acc_sd):
+                    quietest = (float(g[j]), float(a[j]))
             buf = {k: v[len(v) - (n - 1):] for k, v in buf.items()}  # what a later window can still use
         if time.monotonic() - t_start > timeout:
             if not moved:
@@ -330,6 +320,15 @@ def _wait_still(bridge, n: int, crit: Stillness, need_motion: bool, timeout: flo
         b = adis.decode_burst(batch.words, gyro_range=bridge.gyro_range)
         new = {"t": batch.t, "gyro": b.gyro, "acc": b.acc, "mag": b.mag, "temp": b.temp_c}
         buf = {k: np.concatenate([buf[k], new[k]]) for k in _KEYS}
+
+
+def check_capture_args(protocol, samples: int, still_timeout: float) -> None:
+    """Raise `InputError` for a bad --protocol, --samples or --still-timeout."""
+    parse_protocol(protocol)
+    if samples < 2:
+        raise InputError(f"--samples must be at least 2 (a standard deviation needs two), got {samples}")
+    if not still_timeout > 0:
+        raise InputError(f"--still-timeout must be positive seconds, got {still_timeout}")
 
 
 def captured_positions(out, protocol, *, resume: bool, say=print) -> list[dict]:
@@ -362,10 +361,7 @@ def capture(bridge, out, *, protocol, samples: int = 100, resume: bool = False, 
     continues a file from an earlier session: positions already in it are skipped
     (`existing`: what `captured_positions` returned, if it was already called).
     Answering `q` at a prompt stops; the file can be resumed."""
-    if samples < 2:
-        raise InputError(f"--samples must be at least 2 (a standard deviation needs two), got {samples}")
-    if not still_timeout > 0:
-        raise InputError(f"the stillness timeout must be positive seconds, got {still_timeout}")
+    check_capture_args(protocol, samples, still_timeout)
     kind, sensors, total = parse_protocol(protocol)
     steps = protocol_steps(protocol)
     if total < 9:

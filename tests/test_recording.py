@@ -22,10 +22,6 @@ from jaxcal.recording import (POSITION_COLUMNS, RECORD_COLUMNS, Stillness, captu
 from jaxcal.simulator import protocol_rotations
 
 
-def _cli(run_cli, *args):
-    return run_cli(*args)
-
-
 # --- record ------------------------------------------------------------------------------
 
 def test_disconnect_mid_recording_leaves_every_sample_received(run_cli, tmp_path):
@@ -59,16 +55,25 @@ def test_record_duration_and_rate_of_a_paced_stream(run_cli, tmp_path):
 
 def test_ctrl_c_ends_with_a_valid_file_and_a_summary(tmp_path):
     out = tmp_path / "rec.csv"
+    # `jaxcal record` in a child whose Ctrl-C handler is Python's own: a child inherits an
+    # ignored SIGINT from its parent (a test runner started in the background), and then
+    # Python would not install the handler
+    child = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             "from jaxcal.cli import main; sys.exit(main(sys.argv[1:]))")
     with Emulator("stream", session(), rate=adis.FULL_RATE_HZ, loop=True) as emu:
-        proc = subprocess.Popen([sys.executable, "-m", "jaxcal", "record", "--port", emu.path, "--bridge", "stream",
+        proc = subprocess.Popen([sys.executable, "-c", child, "record", "--port", emu.path, "--bridge", "stream",
                                  "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 env={**os.environ, "JAXCAL_CACHE_DIR": "off"})
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
-            time.sleep(0.05)
-        proc.send_signal(signal.SIGINT)
-        stdout, stderr = proc.communicate(timeout=30)
-    assert proc.returncode == 130, stderr
+        try:
+            deadline = time.monotonic() + 60
+            while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGINT)
+            stdout, stderr = proc.communicate(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert proc.returncode == 130, (stdout, stderr)
     assert "interrupted" in stderr
     rec = read_record(out)
     assert f"recorded {len(rec['t'])} samples" in stdout and "[interrupted]" in stdout
@@ -281,20 +286,15 @@ def test_protocols_and_coverage():
     rng = np.random.default_rng(0)
     C = protocol_rotations("paper", "acc", None, rng)
     gravity = np.einsum("mji,j->mi", C, [0.0, 0.0, -1000.0])
-    # the sweep about x alone: 12 steps of 30°, 3 per quadrant about x; its ±z and ±y
-    # positions (gravity ⟂ y, resp. ⟂ z) count once in two quadrants about y and about z
-    assert coverage(gravity[:12]).tolist() == [[3, 3, 3, 3], [1, 0, 1, 0], [0, 1, 0, 1]]
-    counts = coverage(gravity)
-    assert (counts == 4).all(), counts  # 3 from each axis' own sweep + 1 from the other two
-    assert "rule met" in format_coverage(counts, "acc")
-    # without the level position and the next one, −z about x keeps 2 and about y 3
-    fewer = coverage(np.delete(gravity, [0, 1], axis=0))
-    assert fewer.tolist() == [[4, 4, 4, 2], [4, 4, 3, 4], [4, 4, 4, 4]]
-    assert "x 4 4 4 2 | y 4 4 3 4 | z 4 4 4 4 — 1 more needed" in format_coverage(fewer, "acc")
-    assert "36 more needed" in format_coverage(coverage(gravity[:0]), "acc")
-    # a level unit counts for the x and y sweeps (gravity ⟂ both), in the −z quadrant of each
-    c = coverage([[0.0, 0.0, -1000.0]])
-    assert c.tolist() == [[0, 0, 0, 1], [0, 0, 1, 0], [0, 0, 0, 0]]
+    # the count is the one jaxcal calibrate checks (jaxcal.diagnostics.coverage)
+    from jaxcal import diagnostics
+    np.testing.assert_array_equal(coverage(gravity), np.asarray(diagnostics.coverage(gravity)))
+    assert format_coverage(coverage(gravity), "acc").endswith("rule met")
+    one_sweep = coverage(gravity[:12])
+    short = int(np.maximum(0, 3 - one_sweep).sum())
+    assert short > 0 and format_coverage(one_sweep, "acc").endswith(f"— {short} more needed")
+    assert format_coverage(coverage(gravity[:0]), "acc").endswith("36 more needed")
+    assert "x: 0/0/0/1; y: 0/1/0/0; z: 0/0/0/0" in format_coverage(coverage([[0.0, 0.0, -1000.0]]), "acc")
 
 
 # --- segment -----------------------------------------------------------------------------

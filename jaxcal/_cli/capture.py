@@ -25,17 +25,17 @@ def add_arguments(p):
 
 
 def run(args):
-    from ..recording import Stillness, capture, captured_positions, parse_protocol
+    from ..recording import Stillness, capture, captured_positions, check_capture_args
     from .record import open_bridge
 
-    # bad --protocol, thresholds or --out: say so before touching the port
-    parse_protocol(args.protocol)
+    # bad --protocol, --samples, thresholds or --out: say so before touching the port
+    check_capture_args(args.protocol, args.samples, args.still_timeout)
     crit = Stillness(args.gyro_sd, args.acc_sd)
     existing = captured_positions(args.out, args.protocol, resume=args.resume)
     bridge = open_bridge(args)
     try:
-        res = capture(bridge, args.out, protocol=args.protocol, samples=args.samples, resume=args.resume,
-                      auto=args.auto, crit=crit, still_timeout=args.still_timeout, existing=existing)
+        capture(bridge, args.out, protocol=args.protocol, samples=args.samples, resume=args.resume,
+                auto=args.auto, crit=crit, still_timeout=args.still_timeout, existing=existing)
     finally:
         bridge.close()
         print(f"bridge: {bridge.stats.summary(bridge.name)}", flush=True)
