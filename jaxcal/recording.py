@@ -21,7 +21,7 @@ time span. `jaxcal.io.read_positions` reads it.
 gyro axis is <= `gyro_sd` (°/s) and of every accelerometer axis <= `acc_sd` (mg). The
 defaults (3 °/s, 30 mg) sit at about 3× the data-sheet output noise without filtering
 (0.9 °/s, 9 mg rms), so noise alone does not break stillness while any hand or rig motion
-does. (A rotation at a constant slow rate is not caught; nor is it by the paper's method.)
+does. (A slow rotation at a constant rate keeps both sds low and is not caught.)
 
 **Coverage** (the paper's rule: >= 3 positions per quadrant per axis) is counted by
 `jaxcal.diagnostics.coverage`, the same count `jaxcal calibrate` checks afterwards, on the
