@@ -33,17 +33,19 @@ def coverage(vectors, mask=None):
     counted in the quadrant of that projection; directions within ~11° of axis k (projection
     below 0.2 of the length) count nowhere, as they say nothing about rotation about k.
 
-    Pass vectors centred on the sphere (calibrated, or raw minus the bias)."""
-    v = jnp.asarray(vectors, dtype=float)
-    ok = jnp.ones(v.shape[:-1], bool) if mask is None else mask
-    n = jnp.linalg.norm(v, axis=-1)
+    Pass vectors centred on the sphere (calibrated, or raw minus the bias). Numpy in, numpy
+    out (host code: nothing to compile); JAX arrays (inside jit/vmap) use jax.numpy."""
+    xp = np if isinstance(vectors, np.ndarray) and not isinstance(mask, jax.Array) else jnp
+    v = xp.asarray(vectors, dtype=float)
+    ok = xp.ones(v.shape[:-1], bool) if mask is None else xp.asarray(mask)
+    n = xp.linalg.norm(v, axis=-1)
     rows = []
     for k in range(3):
         a, b = v[..., (k + 1) % 3], v[..., (k + 2) % 3]
-        use = ok & (jnp.hypot(a, b) > 0.2 * n)
-        q = jnp.where(a >= 0, jnp.where(b >= 0, 0, 3), jnp.where(b >= 0, 1, 2))
-        rows.append(jnp.stack([jnp.sum(use & (q == i)) for i in range(4)]))
-    return jnp.stack(rows)
+        use = ok & (xp.hypot(a, b) > 0.2 * n)
+        q = xp.where(a >= 0, xp.where(b >= 0, 0, 3), xp.where(b >= 0, 1, 2))
+        rows.append(xp.stack([xp.sum(use & (q == i)) for i in range(4)]))
+    return xp.stack(rows)
 
 
 def planarity(y, mask=None):

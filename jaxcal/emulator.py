@@ -148,11 +148,13 @@ def make_session(*, protocol="paper-acc", preset: str = "adis16405-table1", hold
     from .recording import parse_protocol
     from .simulator import protocol_rotations, simulate
 
-    sim_protocol, sensor, count = parse_protocol(protocol)
+    sim_protocol, sensors, count = parse_protocol(protocol)
     if hold < 1 or move < 2:
         raise ValueError(f"hold must be >= 1 and move >= 2 samples, got {hold} and {move}")
     rng = np.random.default_rng(seed)
-    C = protocol_rotations(sim_protocol, sensor, None if sim_protocol == "paper" else count, rng)
+    # parse_protocol names the sensors whose coverage counts: ('mag',) for the 21-position set.
+    C = protocol_rotations(sim_protocol, "mag" if sensors == ("mag",) else "acc",
+                           None if sim_protocol == "paper" else count, rng)
     if not 0 <= start_position < len(C):
         raise ValueError(f"start_position must be in 0..{len(C) - 1}, got {start_position}")
     kw = dict(preset=preset, sensor="both", per_sample=True, noise_sd=noise_sd)

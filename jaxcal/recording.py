@@ -96,13 +96,7 @@ def coverage(vectors) -> np.ndarray:
     """(3, 4) positions per quadrant per axis of raw position means (`diagnostics.coverage`)."""
     from .diagnostics import coverage as count
 
-    v = np.asarray(vectors, dtype=float).reshape(-1, 3)
-    # padded to a multiple of 64 rows (masked out): JAX then compiles once per session, not
-    # once for every new number of positions (~0.6 s each)
-    size = 64 * (len(v) // 64 + 1)
-    padded = np.zeros((size, 3))
-    padded[:len(v)] = v
-    return np.asarray(count(padded, np.arange(size) < len(v)), dtype=int)
+    return count(np.asarray(vectors, dtype=float).reshape(-1, 3)).astype(int)
 
 
 def format_coverage(counts: np.ndarray, sensor: str) -> str:

@@ -200,7 +200,7 @@ def test_capture_resumes_after_the_port_vanished(run_cli, tmp_path):
     out = tmp_path / "positions.csv"
     hold, move = 150, 40
     cut = 7 * (hold + move) + 60  # inside the hold of position 7
-    with Emulator("stream", session(), faults=[f"disconnect@{cut}"]) as emu:
+    with Emulator("stream", session(protocol="paper-mag"), faults=[f"disconnect@{cut}"]) as emu:
         code, stdout, stderr = _capture(run_cli, emu, out, protocol="paper-mag")
     assert code == 2 and "went away" in stderr
     assert jaxcal.io.read_table(out).numeric(["position"])[:, 0].tolist() == list(range(7))
@@ -369,3 +369,11 @@ def test_window_sd_and_still_intervals():
     assert len(ints) == 2 and ints[0][0] == 0 and ints[1][1] == 500
     # the edges: within a few samples of the motion (its first and last samples are slow)
     assert 195 <= ints[0][1] <= 205 and 255 <= ints[1][0] <= 265
+
+
+@pytest.mark.parametrize("protocol,n", [("paper-acc", 36), ("paper-mag", 21), ("7", 7)])
+def test_emulator_session_has_the_protocol_positions(protocol, n):
+    from jaxcal import emulator
+
+    s = emulator.make_session(protocol=protocol, hold=5, move=2)
+    assert len(np.unique(s.position[s.position >= 0])) == n
