@@ -29,9 +29,13 @@ REFERENCE_TOLERANCE = 0.20
 
 def coverage(vectors, mask=None):
     """Positions per quadrant per axis: (3, 4) counts. For each axis k, a position's
-    direction is projected onto the plane of the other two axes (in cyclic order) and
-    counted in the quadrant of that projection; directions within ~11° of axis k (projection
-    below 0.2 of the length) count nowhere, as they say nothing about rotation about k.
+    direction is projected onto the plane of the other two axes (a, b in cyclic order) and
+    counted in the quadrant of that projection. The quadrants are centred on the axes
+    (+a, +b, −a, −b, each ±45°), so the paper's 30°-step positions sit 15° from every
+    boundary and a placement error does not move them across one: the paper's 36 positions
+    give 3 per quadrant per axis from the rotations about that axis alone. Directions within
+    ~11° of axis k (projection below 0.2 of the length) count nowhere, as they say nothing
+    about rotation about k.
 
     Pass vectors centred on the sphere (calibrated, or raw minus the bias). Numpy in, numpy
     out (host code: nothing to compile); JAX arrays (inside jit/vmap) use jax.numpy."""
@@ -43,7 +47,7 @@ def coverage(vectors, mask=None):
     for k in range(3):
         a, b = v[..., (k + 1) % 3], v[..., (k + 2) % 3]
         use = ok & (xp.hypot(a, b) > 0.2 * n)
-        q = xp.where(a >= 0, xp.where(b >= 0, 0, 3), xp.where(b >= 0, 1, 2))
+        q = xp.floor(xp.mod(xp.arctan2(b, a) + xp.pi / 4, 2 * xp.pi) / (xp.pi / 2))
         rows.append(xp.stack([xp.sum(use & (q == i)) for i in range(4)]))
     return xp.stack(rows)
 

@@ -185,10 +185,21 @@ def test_refuses_nan_positions_and_bad_reference():
 
 
 def test_weak_coverage_warns():
-    y = _acc()[::2]  # 18 positions: some quadrants get fewer than 3
+    sim = _poorly_conditioned(14)  # a cap: gravity never points up in the body frame
     with pytest.warns(RuntimeWarning, match="weak coverage"):
-        res = jaxcal.calibrate(y, 1000.0)
+        res = jaxcal.calibrate(sim.acc, 1000.0)
     assert not res.diagnostics["coverage_ok"]
+    assert min(min(row) for row in res.diagnostics["coverage_after"]) == 0
+
+
+def test_paper_protocol_meets_the_coverage_rule():
+    """The paper's 36 positions give at least 3 per quadrant per axis whatever the
+    placement jitter (quadrants centred on the axes)."""
+    for seed in range(5):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            res = jaxcal.calibrate(_acc(seed), 1000.0)
+        assert res.diagnostics["coverage_ok"]
 
 
 # --- unconverged ----------------------------------------------------------------------

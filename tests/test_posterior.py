@@ -155,6 +155,8 @@ def test_laplace_batch_errors():
 def test_mcmc_sd_agree_with_laplace_on_well_conditioned_data(acc_good):
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no short-chain, acceptance or Laplace warnings
+        # (21 random attitudes need not meet the paper's 3-per-quadrant rule: not this test's point)
+        warnings.filterwarnings("ignore", message="weak coverage", category=RuntimeWarning)
         post = posterior(acc_good.acc, 1000.0, walkers=32, steps=3000, seed=0, sensor="acc", units="mg",
                          progress=False)
     s = post.summary

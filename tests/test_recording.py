@@ -294,7 +294,8 @@ def test_protocols_and_coverage():
     short = int(np.maximum(0, 3 - one_sweep).sum())
     assert short > 0 and format_coverage(one_sweep, "acc").endswith(f"— {short} more needed")
     assert format_coverage(coverage(gravity[:0]), "acc").endswith("36 more needed")
-    assert "x: 0/0/0/1; y: 0/1/0/0; z: 0/0/0/0" in format_coverage(coverage([[0.0, 0.0, -1000.0]]), "acc")
+    # -z is -b (index 3) in the y-z plane of axis x, -a (index 2) in the z-x plane of axis y
+    assert "x: 0/0/0/1; y: 0/0/1/0; z: 0/0/0/0" in format_coverage(coverage([[0.0, 0.0, -1000.0]]), "acc")
 
 
 # --- segment -----------------------------------------------------------------------------
