@@ -67,6 +67,19 @@ def parse_axes(spec: str) -> np.ndarray:
     return A
 
 
+def resolve_axes(axes: str | None, convention: str = "ned") -> np.ndarray:
+    """The sensor-to-body matrix of an `axes` string or a convention (`paper` → PAPER_AXES,
+    on which the corrected eqs. 2–4 equal the vector form); checks that both are valid and
+    that they are not given together."""
+    if convention not in CONVENTIONS:
+        raise ValueError(f"unknown convention {convention!r}; choose one of {', '.join(CONVENTIONS)}")
+    if convention == "paper":
+        if axes is not None:
+            raise ValueError("the paper convention fixes the axes (x left, y forward, z down); do not also pass axes")
+        axes = PAPER_AXES
+    return parse_axes(axes or "+X+Y+Z")
+
+
 def _wrap360(deg):
     # jnp.mod(-1e-15, 360.0) rounds to 360.0: fold that back so headings stay in [0, 360).
     w = jnp.mod(deg, 360.0)
@@ -155,14 +168,10 @@ def attitude(acc, mag, *, axes: str | None = None, convention: str = "ned", decl
     mag = np.asarray(mag, dtype=float)
     if acc.shape[-1:] != (3,) or mag.shape != acc.shape:
         raise ValueError(f"acc and mag must both be (..., 3) arrays of one shape, got {acc.shape} and {mag.shape}")
-    if convention not in CONVENTIONS:
-        raise ValueError(f"unknown convention {convention!r}; choose one of {', '.join(CONVENTIONS)}")
+    A = resolve_axes(axes, convention)
     if convention == "paper":
-        if axes is not None:
-            raise ValueError("the paper convention fixes the axes (x left, y forward, z down); do not also pass axes")
         out = _attitude_paper(acc, mag, declination_deg)
     else:
-        A = parse_axes(axes or "+X+Y+Z")
         out = _attitude_vector(acc @ A.T, mag @ A.T, declination_deg)
     pitch, roll, psi = (np.asarray(x) for x in out)
     bad = np.isnan(psi) | np.isnan(roll) | np.isnan(pitch)

@@ -808,19 +808,13 @@ def heading_samples(acc, mag, acc_samples, mag_samples, *, axes: str | None = No
     """Headings (K, n) in degrees of raw readings `acc`, `mag` (n, 3) under K paired
     posterior draws (K = min(`draws`, S_acc, S_mag), drawn without replacement with `seed`).
     Samples: a `Posterior`, a samples NPZ path, or an (S, 9+) array in JSON units."""
-    from .heading import CONVENTIONS, PAPER_AXES, parse_axes
+    from .heading import resolve_axes
 
     acc = np.asarray(acc, dtype=float)
     mag = np.asarray(mag, dtype=float)
     if acc.ndim != 2 or acc.shape[1] != 3 or mag.shape != acc.shape:
         raise ValueError(f"acc and mag must both be (n, 3) arrays of one shape, got {acc.shape} and {mag.shape}")
-    if convention not in CONVENTIONS:
-        raise ValueError(f"unknown convention {convention!r}; choose one of {', '.join(CONVENTIONS)}")
-    if convention == "paper":
-        if axes is not None:
-            raise ValueError("the paper convention fixes the axes (x left, y forward, z down); do not also pass axes")
-        axes = PAPER_AXES  # eqs. 2-4 (corrected) equal the vector form on these axes
-    A = jnp.asarray(parse_axes(axes or "+X+Y+Z"))
+    A = jnp.asarray(resolve_axes(axes, convention))
     va, vm = _vectors_of(acc_samples, "acc"), _vectors_of(mag_samples, "mag")
     if draws < 1:
         raise ValueError(f"draws must be positive, got {draws}")
