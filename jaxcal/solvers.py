@@ -138,6 +138,19 @@ def initial_vector(y, reference, mask=None):
     return cands[jnp.argmin(s)]
 
 
+#: MINPACK's gradient test: the largest cosine between the residual vector and a column of
+#: the Jacobian at an optimum (measured 1e-8 to 2e-7 there, ≈ 1e-5 at the ellipsoid start).
+GTOL = 1e-6
+
+
+def gradient_cosine(u, args):
+    """max_j |J_jᵀ r| / (|J_j| |r|) of the scaled residuals at normalised parameters `u`."""
+    r = scaled_residuals(u, args)
+    J = jax.jacfwd(scaled_residuals)(u, args)
+    den = jnp.linalg.norm(J, axis=0) * jnp.linalg.norm(r)
+    return jnp.max(jnp.abs(J.T @ r) / jnp.where(den > 0, den, 1.0))
+
+
 def _status_of(result):
     R = optx.RESULTS
     conds = [
@@ -165,6 +178,12 @@ def _optimistix(method, y, reference, mask, v0, s: Settings):
         sol = optx.least_squares(scaled_residuals, solver, u0, args, max_steps=s.max_steps, throw=False)
     v = _denormalise(sol.value, reference)
     status = _status_of(sol.result)
+    # optimistix's trust region can go on rejecting steps at the optimum once rounding makes
+    # every step look uphill, and then reports the step limit from the right answer (seen
+    # under vmap, where batched LAPACK rounds differently). MINPACK's gradient test settles
+    # it: at a least-squares optimum the residual is orthogonal to every Jacobian column.
+    at_optimum = gradient_cosine(sol.value, args) <= GTOL
+    status = jnp.where((status == STATUS.index("max_steps")) & at_optimum, 0, status)
     # A "successful" solve that ended on non-finite numbers is not a calibration.
     status = jnp.where(jnp.all(jnp.isfinite(v)) | (status != 0), status, STATUS.index("nonfinite"))
     steps = sol.stats["num_steps"]

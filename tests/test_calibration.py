@@ -285,3 +285,15 @@ def test_compare_table_smoke(run_cli):
     assert len(lines) == 2
     lm = [l for l in lines if " lm " in l][0].split()
     assert float(lm[4]) == pytest.approx(1.0)  # sigma / best: LM is the least-squares optimum
+
+
+@pytest.mark.parametrize("method", ["lm", "dogleg", "bfgs"])
+def test_step_limit_at_the_optimum_passes_the_gradient_test(method):
+    """A solve stopped by the step limit *at* the optimum is converged (MINPACK's gradient
+    test), as happens when rounding makes the trust region reject every step there; one
+    stopped away from it is not (test_step_limit_is_reported_as_unconverged)."""
+    y = _acc()
+    best = jaxcal.calibrate(y, 1000.0, method="gn")
+    res = jaxcal.calibrate(y, 1000.0, method=method, init=best.params, settings=Settings(max_steps=1))
+    assert res.converged, res.reason
+    assert res.sigma_after == pytest.approx(best.sigma_after, rel=1e-9)
