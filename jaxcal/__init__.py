@@ -9,6 +9,8 @@ from importlib.metadata import PackageNotFoundError, version
 
 from . import igrf as igrf
 from . import model as model
+from .batch import BatchResult as BatchResult
+from .batch import calibrate_batch as calibrate_batch
 from .calibration import Calibration as Calibration
 from .calibration import calibrate as calibrate
 from .heading import attitude as attitude

@@ -1,7 +1,5 @@
-"""Every script in examples/ runs on the bundled data (issue 7).
-
-An example whose feature has not landed yet is listed in EXPECTED and skipped, with the
-reason, until its script exists."""
+"""Every script in examples/ runs on the bundled data (issue 7); every example the issue
+asks for (EXPECTED) must exist."""
 
 from __future__ import annotations
 
@@ -32,8 +30,7 @@ def _scripts():
 @pytest.mark.parametrize("name", _scripts())
 def test_example_runs(name, tmp_path):
     script = EXAMPLES / name
-    if not script.exists():
-        pytest.skip(f"examples/{name} is not written yet: its feature, {EXPECTED[name]}, has not landed")
+    assert script.exists(), f"examples/{name} is missing (it shows {EXPECTED[name]})"
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
                           timeout=300, env=env)
