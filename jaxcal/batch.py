@@ -99,7 +99,7 @@ _REFUSED_MASK = sum(BIT[f] for f in REFUSALS)
 
 #: Default units per jitted call (per device): measured on a 2-core CPU (benchmarks/batch.py),
 #: larger chunks lose the cache and every unit pays for the slowest unit's loop.
-CHUNK_PER_DEVICE = 256
+CHUNK_PER_DEVICE = 512
 
 
 # --- quality thresholds -------------------------------------------------------------------
@@ -385,7 +385,7 @@ def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
     too_few = n < MIN_POSITIONS
     nonfinite = jnp.any(mask & ~finite) if not drop_invalid else jnp.asarray(False)
     med = _masked_median(jnp.linalg.norm(y0, axis=-1), use)
-    mismatch = ~ref_ok | ((n > 0) & ~(jnp.abs(med - ref) <= dg.REFERENCE_TOLERANCE * ref)) | (med == 0)
+    mismatch = ~ref_ok | ((n > 0) & ~(jnp.abs(med - ref) <= dg.REFERENCE_TOLERANCE * ref))
     pl = dg.planarity(y0, use)
     degenerate = ~too_few & ~(pl >= dg.PLANARITY_LIMIT)
     refused = too_few | nonfinite | mismatch | degenerate

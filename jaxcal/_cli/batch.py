@@ -27,6 +27,7 @@ def add_arguments(p):
     from ..igrf import UNIT_CHOICES, add_place_arguments
     from ..solvers import METHODS
 
+    p.formatter_class = argparse.RawDescriptionHelpFormatter  # keep the column list on its lines
     p.add_argument("input", metavar="INPUT", help="CSV with a unit column, a directory of per-unit CSVs, or an NPZ file")
     p.add_argument("--sensor", choices=("acc", "mag"), help="which columns (or NPZ array) to use")
     p.add_argument("--reference", required=True, metavar="VALUE",
