@@ -281,35 +281,16 @@ class BatchResult:
     def calibration(self, i):
         """Unit i as a `Calibration` (the type `calibrate` returns; `residuals` is None: the
         batch keeps none). Not available for a unit that was not fitted."""
-        from .calibration import Calibration
+        from .calibration import Calibration, crb_dict, report
 
         if not self.fitted[i]:
             raise ValueError(f"unit {self.unit[i]} was not fitted: {self.reason(i)}")
         v = self.vector[i]
-        finite = bool(np.all(np.isfinite(v)))
         converged = bool(self.converged[i])
         reason = self.reason(i)
-        cond = float(self.condition_number[i])
-        ok_after, txt_after = dg.coverage_report(self.coverage_after[i] if finite else self.coverage_before[i])
-        # The same notes as `calibrate` gives for one unit.
-        notes = []
-        if not ok_after:
-            notes.append(f"weak coverage: fewer than {dg.MIN_PER_QUADRANT} positions in some quadrant per axis "
-                         f"({txt_after}); add positions rotated about the axes with few")
-        if not cond <= dg.CONDITION_LIMIT:
-            notes.append(f"poorly determined: Jacobian condition number {cond:.3g}")
-        if not converged:
-            notes.append(f"{self.method}: {reason}")
-        diagnostics = {
-            "coverage_before": self.coverage_before[i].tolist(),
-            "coverage_after": self.coverage_after[i].tolist(),
-            "coverage_ok": ok_after,
-            "min_per_quadrant": dg.MIN_PER_QUADRANT,
-            "condition_number": cond if math.isfinite(cond) else None,
-            "planarity": float(self.planarity[i]),
-            "warnings": notes,
-        }
-        crb = {k: (x if math.isfinite(x) else None) for k, x in dg.sd_to_dict(self.crb_sd[i]).items()}
+        diagnostics = report(self.method, reason, converged, v, self.coverage_before[i], self.coverage_after[i],
+                             self.condition_number[i], self.planarity[i])
+        crb = crb_dict(self.crb_sd[i])
         ev = int(self.evaluations[i])
         return Calibration(
             params=model.from_vector(jnp.asarray(v)), method=self.method, converged=converged, reason=reason,

@@ -133,28 +133,11 @@ def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str =
     else:
         reason = _REASONS[status]
     converged = status == "converged"
-    finite = bool(np.all(np.isfinite(np.asarray(v))))
     noise = float(sm["noise_sd"])
-    crb = {k: (x if math.isfinite(x) else None) for k, x in dg.sd_to_dict(sm["crb_sd"]).items()}
-    cond = float(sm["condition_number"])
-    ok_after, txt_after = dg.coverage_report(sm["coverage_after"] if finite else sm["coverage_before"])
-    notes = []
-    if not ok_after:
-        notes.append(f"weak coverage: fewer than {dg.MIN_PER_QUADRANT} positions in some quadrant per axis "
-                     f"({txt_after}); add positions rotated about the axes with few")
-    if not cond <= dg.CONDITION_LIMIT:
-        notes.append(f"poorly determined: Jacobian condition number {cond:.3g}")
-    if not converged:
-        notes.append(f"{method}: {reason}")
-    diagnostics = {
-        "coverage_before": sm["coverage_before"].tolist(),
-        "coverage_after": sm["coverage_after"].tolist(),
-        "coverage_ok": ok_after,
-        "min_per_quadrant": dg.MIN_PER_QUADRANT,
-        "condition_number": cond if math.isfinite(cond) else None,
-        "planarity": float(sm["planarity"]),
-        "warnings": notes,
-    }
+    crb = crb_dict(sm["crb_sd"])
+    diagnostics = report(method, reason, converged, v, sm["coverage_before"], sm["coverage_after"],
+                         sm["condition_number"], sm["planarity"])
+    notes = diagnostics["warnings"]
     if warn:
         for n in notes:
             warnings.warn(n, RuntimeWarning, stacklevel=2)
@@ -169,6 +152,37 @@ def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str =
         crb_sd=crb, diagnostics=diagnostics,
     )
 
+
+
+def crb_dict(sd) -> dict:
+    """CRB sd (9,) in model units → the JSON keys (degrees), None where not finite."""
+    return {k: (x if math.isfinite(x) else None) for k, x in dg.sd_to_dict(sd).items()}
+
+
+def report(method, reason, converged, vector, coverage_before, coverage_after, condition_number,
+           planarity) -> dict:
+    """The `diagnostics` object of the calibration JSON, with its `warnings` (weak coverage,
+    poor conditioning, not converged), from one fit's numbers (shared with the batch)."""
+    finite = bool(np.all(np.isfinite(np.asarray(vector))))
+    cond = float(condition_number)
+    ok_after, txt_after = dg.coverage_report(coverage_after if finite else coverage_before)
+    notes = []
+    if not ok_after:
+        notes.append(f"weak coverage: fewer than {dg.MIN_PER_QUADRANT} positions in some quadrant per axis "
+                     f"({txt_after}); add positions rotated about the axes with few")
+    if not cond <= dg.CONDITION_LIMIT:
+        notes.append(f"poorly determined: Jacobian condition number {cond:.3g}")
+    if not converged:
+        notes.append(f"{method}: {reason}")
+    return {
+        "coverage_before": np.asarray(coverage_before).tolist(),
+        "coverage_after": np.asarray(coverage_after).tolist(),
+        "coverage_ok": ok_after,
+        "min_per_quadrant": dg.MIN_PER_QUADRANT,
+        "condition_number": cond if math.isfinite(cond) else None,
+        "planarity": float(planarity),
+        "warnings": notes,
+    }
 
 
 @functools.lru_cache(maxsize=None)
