@@ -163,3 +163,33 @@ def norm_rmse(params: Params, y_m: Float[Array, "m 3"], reference, mask=None) ->
     if mask is not None:
         e = jnp.where(mask, e, 0.0)
     return jnp.sqrt(jnp.sum(e * e, axis=-1) / _count(y_m, mask))
+
+
+# --- the residuals as a quadric (for the solvers' compressed least-squares problem) -------
+
+def quadric_features(x: Float[Array, "... 3"]) -> Float[Array, "... 10"]:
+    """φ(x) = [x₀², x₁², x₂², 2x₀x₁, 2x₀x₂, 2x₁x₂, 2x₀, 2x₁, 2x₂, 1] of `quadric`."""
+    a, b, c = x[..., 0], x[..., 1], x[..., 2]
+    return jnp.stack([a * a, b * b, c * c, 2 * a * b, 2 * a * c, 2 * b * c, 2 * a, 2 * b, 2 * c,
+                      jnp.ones_like(a)], axis=-1)
+
+
+def quadric(params: Params, reference, centre=0.0, scale=1.0) -> Float[Array, "10"]:
+    """The residual of eq. 7 as a quadric in the data: coefficients q (10,) with
+
+        residuals(params, y, reference) / reference² = quadric_features((y − centre) / scale) · q
+
+    for every reading y. It is `residuals` expanded: |M(y − b)|² = s²(x − β)ᵀ S (x − β) with
+    S = MᵀM, x = (y − centre)/s, β = (b − centre)/s. Because the residuals are linear in q,
+    Σ rᵢ² depends on the data only through the 10 × 10 Gram matrix of the features, which
+    is what lets the solvers work on 10 numbers per unit instead of one per position.
+    One unit (no leading axes); written in scalars so that its Jacobian is cheap."""
+    M = matrix(params)
+    m = [[M[i, j] for j in range(3)] for i in range(3)]
+    S = [[sum(m[k][i] * m[k][j] for k in range(3)) for j in range(3)] for i in range(3)]
+    centre = jnp.broadcast_to(jnp.asarray(centre, dtype=float), (3,))
+    beta = [(params.bias[i] - centre[i]) / scale for i in range(3)]
+    k = (jnp.asarray(scale) / jnp.asarray(reference)) ** 2
+    Sb = [sum(S[i][j] * beta[j] for j in range(3)) for i in range(3)]
+    return jnp.stack([k * S[0][0], k * S[1][1], k * S[2][2], k * S[0][1], k * S[0][2], k * S[1][2],
+                      -k * Sb[0], -k * Sb[1], -k * Sb[2], k * sum(beta[i] * Sb[i] for i in range(3)) - 1.0])

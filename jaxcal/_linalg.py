@@ -1,0 +1,135 @@
+"""Small dense linear algebra (n ≤ 10) written out element by element.
+
+jnp.linalg on a CPU calls LAPACK once per matrix: under `vmap` over thousands of units that
+is a loop of tiny library calls (an SVD of a 10 × 9 matrix costs ≈ 8 µs a unit here, more
+than a whole Levenberg–Marquardt solve). Written out as scalar expressions, the same
+factorisations become a few fused element-wise loops over the unit axis when vmapped, and
+the programs contain no LAPACK call at all (which is also what lets several CPU devices run
+them side by side; see `jaxcal.batch`). For one unit they are as exact as LAPACK's
+(Cholesky and Householder QR are backward stable; `condition_number` agrees with an SVD to
+~1e-10).
+
+Matrices are jnp arrays of static shape; the loops below are Python loops, unrolled at
+trace time.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def cholesky(A):
+    """Lower-triangular L with L Lᵀ = A, for a symmetric positive *semi*definite A.
+
+    Column by column (outer-product form: n steps of vector operations, so the traced
+    program stays small). A pivot that is not positive (an exactly singular direction,
+    up to rounding) gives a zero column instead of a NaN, so L Lᵀ = A + O(ε|A|) still
+    holds: what a least-squares compression needs for data that fit a quadric exactly."""
+    n = A.shape[0]
+    idx = jnp.arange(n)
+    cols = []
+    for j in range(n):
+        d = A[j, j]
+        ok = d > 0
+        col = jnp.where((idx >= j) & ok, A[:, j] / jnp.sqrt(jnp.where(ok, d, 1.0)), 0.0)
+        A = A - col[:, None] * col[None, :]
+        cols.append(col)
+    return jnp.stack(cols, axis=1)
+
+
+def solve_lower(L, b):
+    """x with L x = b (L lower-triangular, nonzero diagonal); b may be a vector or a
+    matrix of right-hand sides (one per column)."""
+    n = L.shape[0]
+    xs = []
+    for j in range(n):
+        xj = b[j] / L[j, j]
+        b = b - (L[:, j] if b.ndim == 1 else L[:, j][:, None]) * xj
+        xs.append(xj)
+    return jnp.stack(xs)
+
+
+def solve_upper(U, b):
+    """x with U x = b (U upper-triangular, nonzero diagonal); b a vector or a matrix."""
+    n = U.shape[0]
+    xs = [None] * n
+    for j in reversed(range(n)):
+        xj = b[j] / U[j, j]
+        b = b - (U[:, j] if b.ndim == 1 else U[:, j][:, None]) * xj
+        xs[j] = xj
+    return jnp.stack(xs)
+
+
+def cho_solve(L, b):
+    """x with L Lᵀ x = b."""
+    return solve_upper(L.T, solve_lower(L, b))
+
+
+def spd_solve(A, b):
+    """x with A x = b for a symmetric positive definite A (NaN when it is not)."""
+    L = cholesky(A)
+    return cho_solve(L, b)
+
+
+def inverse_diagonal(A):
+    """diag(A⁻¹) of a symmetric positive definite A: Σ_k (L⁻¹)_{ki}² with A = L Lᵀ."""
+    Linv = solve_lower(cholesky(A), jnp.eye(A.shape[0], dtype=A.dtype))
+    return jnp.sum(Linv * Linv, axis=0)
+
+
+def matvec(A, x):
+    return A @ x
+
+
+def qr_r(A):
+    """R (n × n, upper) of A = Q R for an m × n matrix A (m ≥ n), by Householder
+    reflections; |R x| = |A x| for every x."""
+    m, n = A.shape
+    idx = jnp.arange(m)
+    for j in range(n):
+        col = jnp.where(idx >= j, A[:, j], 0.0)
+        norm = jnp.sqrt(jnp.sum(col * col))
+        alpha = jnp.where(A[j, j] >= 0, -norm, norm)
+        v = col - jnp.where(idx == j, alpha, 0.0)
+        vv = jnp.sum(v * v)
+        tau = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
+        A = A - tau * v[:, None] * jnp.sum(v[:, None] * A, axis=0)[None, :]
+    return jnp.triu(A[:n])
+
+
+def gram(F):
+    """Fᵀ F. Products between the unrolled steps are left to dots on purpose: a dot is
+    where XLA stops fusing, and without it XLA fuses the producer of a matrix into each
+    of the many small kernels of an unrolled factorisation and recomputes it there
+    (measured: a 36-row Gram matrix written as a sum, then a 10 × 10 Cholesky, 4× slower
+    than with the dot)."""
+    return F.T @ F
+
+
+def largest_eigenvalue(S, squarings: int = 6):
+    """λ_max of a symmetric positive semidefinite S by repeated squaring: S^(2^k) (traces
+    normalised) is all but rank one along the top eigenvector, whose Rayleigh quotient
+    in S is then exact to rounding unless the top two eigenvalues are within a factor
+    ~ 1 + 2^-k of each other; the Rayleigh quotient's relative error is at most about
+    2^-(k+1) / e, 0.3 % for k = 6, and far smaller unless eigenvalues crowd the top."""
+    P = S
+    for _ in range(squarings):
+        P = P / jnp.trace(P)
+        P = P @ P
+    v = jnp.sum(P * jnp.sign(P[jnp.argmax(jnp.diagonal(P))])[None, :], axis=1)
+    return jnp.sum(v * matvec(S, v)) / jnp.sum(v * v)
+
+
+def condition_number(A):
+    """2-norm condition number σ_max / σ_min of an m × n matrix A (m ≥ n): R of a QR
+    factorisation (same singular values), then the largest eigenvalues of Rᵀ R and of
+    R⁻¹ R⁻ᵀ (`largest_eigenvalue`; R is inverted, never Rᵀ R, so nothing squares the
+    conditioning). Agrees with an SVD to ~1e-10 on calibration Jacobians
+    (tests/test_linalg.py), to a few digits when the two extreme singular values at either
+    end are nearly tied. ∞ when A is rank deficient."""
+    R = qr_r(A)
+    Rinv = solve_upper(R, jnp.eye(R.shape[1], dtype=A.dtype))
+    big = largest_eigenvalue(gram(R))
+    small = largest_eigenvalue(gram(Rinv.T))
+    cond = jnp.sqrt(big * small)
+    return jnp.where(jnp.isfinite(cond), cond, jnp.inf)
