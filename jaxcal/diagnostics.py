@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import model
+from . import _linalg, model
 from .io import MIN_POSITIONS, InputError
 from .model import PARAM_KEYS
 
@@ -46,33 +46,43 @@ def coverage(vectors, mask=None):
     rows = []
     for k in range(3):
         a, b = v[..., (k + 1) % 3], v[..., (k + 2) % 3]
-        use = ok & (xp.hypot(a, b) > 0.2 * n)
-        q = xp.floor(xp.mod(xp.arctan2(b, a) + xp.pi / 4, 2 * xp.pi) / (xp.pi / 2))
-        rows.append(xp.stack([xp.sum(use & (q == i)) for i in range(4)]))
+        use = ok & (a * a + b * b > 0.04 * n * n)
+        # The quadrant of angle atan2(b, a) in [−45°, 45°), [45°, 135°), ... as comparisons
+        # (no arctan: this runs for every unit of a batch).
+        quadrants = [(a > 0) & (b < a) & (b >= -a), (b > 0) & (a <= b) & (a > -b),
+                     (a < 0) & (b > a) & (b <= -a), (b < 0) & (a >= b) & (a < -b)]
+        rows.append(xp.stack([xp.sum(use & q) for q in quadrants]))
     return xp.stack(rows)
 
 
 def planarity(y, mask=None):
-    """Smallest over largest singular value of the centred positions (0: one plane)."""
+    """Smallest over largest singular value of the centred positions (0: one plane): the
+    square root of the extreme eigenvalues of their 3 × 3 scatter matrix (written out, no
+    LAPACK call; exact to rounding for ratios above ~1e-7, which is all a threshold of 0.02
+    needs)."""
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
     w = ok.astype(y.dtype)
-    c = jnp.sum(y * w[:, None], axis=0) / jnp.sum(w)
-    s = jnp.linalg.svd((y - c) * w[:, None], compute_uv=False)
-    return s[-1] / s[0]
+    c = jnp.sum(jnp.where(ok[:, None], y, 0.0), axis=0) / jnp.sum(w)
+    X = jnp.where(ok[:, None], y - c, 0.0)
+    C = _linalg.gram(X)
+    C = C / jnp.trace(C)
+    big = _linalg.largest_eigenvalue(C)
+    adj = jnp.stack([jnp.cross(C[1], C[2]), jnp.cross(C[2], C[0]), jnp.cross(C[0], C[1])])  # C⁻¹ · det C
+    det = C[0] @ jnp.cross(C[1], C[2])
+    small = det / _linalg.largest_eigenvalue(adj)  # 1 / λ_max(C⁻¹)
+    return jnp.sqrt(jnp.maximum(small, 0.0) / big)
 
 
-def _jacobian(vector, y, reference, mask):
-    from .solvers import scaled_residuals, _normalise
-
-    args = (y, reference, jnp.ones(y.shape[0], bool) if mask is None else mask)
-    return jax.jacfwd(scaled_residuals)(_normalise(vector, reference), args)
-
-
-def condition_number(vector, y, reference, mask=None):
+def condition_number(vector, y, reference, mask=None, problem=None):
     """Condition number of the Jacobian of the residuals (normalised parameters: angles,
-    scale factors, bias/|y|; residuals / |y|²) at `vector`."""
-    s = jnp.linalg.svd(_jacobian(vector, y, reference, mask), compute_uv=False)
-    return s[0] / s[-1]
+    scale factors, bias/|y|; residuals / |y|²) at `vector`. Computed on the compressed
+    residuals (`solvers.Problem`: the same singular values) and estimated by power
+    iteration (`_linalg.condition_number`, a lower bound good to a few digits)."""
+    from .solvers import _normalise, compress, compressed_residuals
+
+    problem = compress(y, reference, mask) if problem is None else problem
+    J = jax.jacfwd(compressed_residuals)(_normalise(vector, reference), problem)
+    return _linalg.condition_number(J)
 
 
 def residual_sd_factor(vector, y):
@@ -92,24 +102,38 @@ def noise_sd_estimate(vector, y, reference, mask=None):
     return jnp.sqrt(jnp.sum(r * r) / (jnp.sum(ok) - 9))
 
 
-def crb_covariance(vector, y, reference, noise_sd, mask=None):
-    """Cramér–Rao bound of the nine parameters (model units: radians, –, input units) for
-    a per-axis Gaussian reading noise of sd `noise_sd` on each position, the reference
-    known exactly: (Σ_i g_i g_iᵀ / var_i)⁻¹ with g_i = ∂r_i/∂θ, var_i = noise_sd² (2|Mᵀŷ_i|)²."""
+def crb_information(vector, y, reference, noise_sd, mask=None, problem=None):
+    """Fisher information of the nine parameters (model units: radians, –, input units)
+    for a per-axis Gaussian reading noise of sd `noise_sd` on each position, the reference
+    known exactly: Σ_i g_i g_iᵀ / var_i with g_i = ∂r_i/∂θ, var_i = noise_sd² (2|Mᵀŷ_i|)².
+
+    Computed through `model.quadric` (r_i = |y|² φ(x_i)·q(θ)): the sum is
+    |y|⁴ Q'ᵀ (Σ_i φ_i φ_iᵀ / var_i) Q' with Q' = ∂q/∂θ, a 10 × 9 Jacobian, instead of
+    one gradient per position."""
+    from .solvers import compress
+
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
-
-    def r(v):
-        return model.residuals(model.from_vector(v), y, reference)
-
-    J = jax.jacfwd(r)(vector)
+    problem = compress(y, reference, ok) if problem is None else problem
     sd = noise_sd * residual_sd_factor(vector, y)
-    Jw = jnp.where(ok[:, None], J / sd[:, None], 0.0)
-    return jnp.linalg.inv(Jw.T @ Jw)
+    F = model.quadric_features((jnp.where(ok[:, None], y, 0.0) - problem.centre) / problem.scale)
+    Fw = jnp.where(ok[:, None], F / sd[:, None], 0.0)
+    Q = jax.jacfwd(lambda v: model.quadric(model.from_vector(v), reference, problem.centre, problem.scale))(vector)
+    return jnp.asarray(reference) ** 4 * (Q.T @ _linalg.gram(Fw) @ Q)
 
 
-def crb_sd(vector, y, reference, noise_sd, mask=None):
-    """CRB sd (9,) in model units (angles in radians)."""
-    return jnp.sqrt(jnp.diag(crb_covariance(vector, y, reference, noise_sd, mask)))
+def crb_covariance(vector, y, reference, noise_sd, mask=None):
+    """Cramér–Rao bound (9, 9): the inverse of `crb_information`."""
+    return jnp.linalg.inv(crb_information(vector, y, reference, noise_sd, mask))
+
+
+def crb_sd(vector, y, reference, noise_sd, mask=None, problem=None):
+    """CRB sd (9,) in model units (angles in radians): sqrt diag of `crb_covariance`,
+    without forming the inverse (`_linalg.inverse_diagonal`, no LAPACK call)."""
+    # The information matrix is badly scaled (radians against input units): scale it to a
+    # unit diagonal before factorising, and back.
+    F = crb_information(vector, y, reference, noise_sd, mask, problem)
+    d = jnp.sqrt(jnp.diagonal(F))
+    return jnp.sqrt(_linalg.inverse_diagonal(F / (d[:, None] * d[None, :]))) / d
 
 
 def sd_to_dict(sd) -> dict[str, float]:
@@ -183,11 +207,12 @@ SUMMARY_KEYS = ("sigma_before", "sigma_after", "rmse_before", "rmse_after", "res
 
 
 @jax.jit
-def summary(vector, y, reference, mask=None, noise_sd=jnp.nan):
+def summary(vector, y, reference, mask=None, noise_sd=jnp.nan, problem=None):
     """Everything reported about one fit, in one jitted (and vmap-able) call: σ and RMSE
     before (identity) and after, residuals, the noise estimate, the CRB sd (with `noise_sd`,
     or the estimate when it is NaN), the condition number, coverage before (raw minus the
-    data centre) and after, and planarity. NaN where the fit is not finite."""
+    data centre) and after, and planarity. NaN where the fit is not finite. `problem`: the
+    solve's `solvers.Problem` of the same data, if at hand (saves recomputing it)."""
     from .thinshell import data_centre_radius
 
     mask = jnp.ones(y.shape[0], bool) if mask is None else mask
@@ -204,8 +229,8 @@ def summary(vector, y, reference, mask=None, noise_sd=jnp.nan):
         "residuals": jnp.where(mask, model.residuals(p, y, reference), jnp.nan),
         "noise_sd_estimate": est,
         "noise_sd": sd,
-        "crb_sd": crb_sd(vector, y, reference, sd, mask),
-        "condition_number": condition_number(vector, y, reference, mask),
+        "crb_sd": crb_sd(vector, y, reference, sd, mask, problem),
+        "condition_number": condition_number(vector, y, reference, mask, problem),
         "coverage_before": coverage(y - centre, mask),
         "coverage_after": coverage(model.apply(p, y), mask),
         "planarity": planarity(y, mask),

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import model
+from . import _linalg, model
 
 # Initial interval half-widths relative to the data (see module docstring).
 ANGLE_HALF_WIDTH = math.radians(3.0)
@@ -70,7 +70,10 @@ def sphere_fit(y, mask=None):
     s = jnp.mean(half)
     x = (y - c0) / s  # centred and scaled for conditioning
     A = jnp.concatenate([2 * x, jnp.ones((y.shape[0], 1), y.dtype)], axis=1) * w[:, None]
-    sol, *_ = jnp.linalg.lstsq(A, jnp.sum(x * x, axis=1) * w)
+    # Normal equations of a well-conditioned 4-column problem (centred, scaled), written
+    # out (`_linalg`): no LAPACK call per unit under vmap.
+    sol = _linalg.spd_solve(_linalg.gram(A),
+                            jnp.sum(A * (jnp.sum(x * x, axis=1) * w)[:, None], axis=0))
     c = sol[:3]
     return c0 + s * c, s * jnp.sqrt(sol[3] + c @ c)
 

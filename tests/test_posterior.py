@@ -157,7 +157,10 @@ def test_mcmc_sd_agree_with_laplace_on_well_conditioned_data(acc_good):
         warnings.simplefilter("error")  # no short-chain, acceptance or Laplace warnings
         # (21 random attitudes need not meet the paper's 3-per-quadrant rule: not this test's point)
         warnings.filterwarnings("ignore", message="weak coverage", category=RuntimeWarning)
-        post = posterior(acc_good.acc, 1000.0, walkers=32, steps=3000, seed=0, sensor="acc", units="mg",
+        # τ of log σ is ≈ 65 steps with the DE move, so 50 τ needs > 3250 steps: 4000 leaves room
+        # for the estimate's own scatter (at 3000 the warning came and went with 1e-11 changes
+        # of the start).
+        post = posterior(acc_good.acc, 1000.0, walkers=32, steps=4000, seed=0, sensor="acc", units="mg",
                          progress=False)
     s = post.summary
     for k in PARAM_KEYS:
@@ -165,7 +168,7 @@ def test_mcmc_sd_agree_with_laplace_on_well_conditioned_data(acc_good):
     assert 0.1 < s["acceptance_fraction"] < 0.9
     assert s["steps"] >= 50 * max(s["autocorr_time"].values())
     assert s["n_effective"] > 1000
-    assert post.samples.shape[1] == 10 and post.chain.shape == (3000, 32, 10)
+    assert post.samples.shape[1] == 10 and post.chain.shape == (4000, 32, 10)
     # the truth is inside the 95 % intervals of this unit's nine parameters (seeded)
     truth = model.to_dict(acc_good.truth["acc"])
     inside = [s["params"][k]["q025"] <= truth[k] <= s["params"][k]["q975"] for k in PARAM_KEYS]
