@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jaxcal
 from jaxcal import model, simulator, solvers
 from jaxcal.batch import CHUNK_PER_DEVICE, CPU_COMPILER_OPTIONS, calibrate_batch
 
@@ -86,8 +87,9 @@ def _normalised(v):
 
 
 def time_batch(y, repeat):
+    chunk = CHUNK_PER_DEVICE * jax.local_device_count()  # calibrate_batch's default chunk
     t0 = time.perf_counter()
-    calibrate_batch(y[:CHUNK_PER_DEVICE], REF, method="lm")  # compiles the chunk program
+    calibrate_batch(y[:chunk], REF, method="lm")  # compiles the chunk program
     first = time.perf_counter() - t0
     times, res = [], None
     for _ in range(repeat):
@@ -95,13 +97,14 @@ def time_batch(y, repeat):
         res = calibrate_batch(y, REF, method="lm")
         times.append(time.perf_counter() - t0)
     t0 = time.perf_counter()
-    calibrate_batch(y[:CHUNK_PER_DEVICE], REF, method="lm")
+    calibrate_batch(y[:chunk], REF, method="lm")
     one_chunk = time.perf_counter() - t0
     return res, times, first - one_chunk
 
 
 def time_engine(y, repeat):
-    """vmapped solvers.solve alone, in the batch's chunks (and with its compiler options)."""
+    """vmapped solvers.solve alone, in the batch's chunks (and with its compiler options),
+    on one device."""
     f = jax.jit(jax.vmap(lambda a: solvers.solve(a, REF, method="lm").vector), compiler_options=CPU_COMPILER_OPTIONS)
     c = CHUNK_PER_DEVICE
     f(y[:c]).block_until_ready()
@@ -222,7 +225,10 @@ def main():
     ap.add_argument("--million-method", default="ellipsoid")
     ap.add_argument("--no-million", action="store_true")
     ap.add_argument("--dask-workers", type=int, default=2, help="Dask LocalCluster processes (0: skip)")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="CPU devices for the batch (default: one per core, as `jaxcal batch`)")
     a = ap.parse_args()
+    jaxcal.use_cpu_cores(a.devices)
 
     print(f"benchmarks/batch.py: {a.units} units x 36 positions, float64, {jax.device_count()} "
           f"{jax.devices()[0].platform} device(s), {os.cpu_count()} cores, load average "
@@ -234,7 +240,7 @@ def main():
     res, bt, compile_s = time_batch(y, a.repeat)
     b = min(bt)
     its = res.iterations
-    print(f"jaxcal batch LM (calibrate_batch, chunks of {CHUNK_PER_DEVICE}): warm {b:.2f} s "
+    print(f"jaxcal batch LM (calibrate_batch, {CHUNK_PER_DEVICE} units per device per call): warm {b:.2f} s "
           f"(best of {a.repeat}; all: {', '.join(f'{t:.2f}' for t in bt)}) = {b / a.units * 1e6:.0f} us/unit; "
           f"compile {compile_s:.1f} s; {int(res.ok.sum())}/{a.units} passed; "
           f"LM iterations mean {its.mean():.1f}, max {its.max()}")

@@ -8,6 +8,7 @@ float64 (`jax_enable_x64` is switched on when jaxcal is imported).
 from importlib.metadata import PackageNotFoundError, version
 
 from . import igrf as igrf
+from ._config import use_cpu_cores as use_cpu_cores
 from . import model as model
 from .batch import BatchResult as BatchResult
 from .batch import calibrate_batch as calibrate_batch

@@ -36,3 +36,20 @@ def enable_compilation_cache() -> str | None:
 
     _aot.activate(d)
     return d
+
+
+def use_cpu_cores(n: int | None = None) -> int:
+    """Give JAX one CPU device per core (`n`, default all cores), so that the batch engine
+    runs a chunk on every core (`jaxcal batch` does this; see `jaxcal.batch`). Works only
+    before JAX's first computation, and leaves an explicit choice alone (`XLA_FLAGS`
+    with `--xla_force_host_platform_device_count`, or `JAX_NUM_CPU_DEVICES`). Returns the
+    number of CPU devices JAX will have."""
+    from jax._src import xla_bridge
+
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") \
+            or "JAX_NUM_CPU_DEVICES" in os.environ or xla_bridge.backends_are_initialized():
+        return len(jax.devices("cpu"))
+    if n is None:
+        n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    jax.config.update("jax_num_cpu_devices", int(n))
+    return int(n)

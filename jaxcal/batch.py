@@ -8,8 +8,8 @@ Each unit is fitted by `solvers.solve` and described by `diagnostics.summary`, v
 units, as `calibrate` does for one unit. The results agree with `calibrate` to the resolution
 of each method, not bit for bit (vmapping changes the rounding; see `tests/test_batch.py`):
 ≤ 1e-10 in the solvers' normalised parameters (angles, scale factors, bias / |y|) for `lm`,
-`gn`, `dogleg` and `ellipsoid`; BFGS and Thin-Shell compare values of one scalar objective,
-which resolve their minimum only to ~1e-9 of it, and agree to that. A unit's result does not
+`gn`, `dogleg`, `bfgs` and `ellipsoid`; Thin-Shell compares values of σ, which resolve its
+minimum only to ~1e-9 of the parameters, and agrees to that. A unit's result does not
 depend on the chunk size, its neighbours or the number of devices (bit for bit).
 
 What `diagnostics.check_inputs` refuses for one unit with an `InputError` becomes per-unit
@@ -28,9 +28,11 @@ an object that makes units on demand), so the inputs need not be in memory eithe
 
 **Devices**: each chunk's unit axis is split over all local JAX devices (a 1-D mesh) and each
 device runs the jitted program on its shard. On a CPU, JAX makes one device unless told
-otherwise (`XLA_FLAGS=--xla_force_host_platform_device_count=N` before JAX starts); one CPU
-device already uses the cores for its batched linear algebra, so extra CPU devices gain
-little, and with jaxlib 0.10 they need small chunks (`CPU_MULTI_DEVICE_UNITS`).
+otherwise, and one device runs one chunk at a time on (mostly) one core: for a batch, make
+one CPU device per core before JAX's first computation — `jaxcal.use_cpu_cores()` (what
+`jaxcal batch` does), `jax.config.update("jax_num_cpu_devices", N)` or
+`XLA_FLAGS=--xla_force_host_platform_device_count=N` — which halves the time on 2 cores
+(benchmarks/batch.py). Thin-Shell (`LAPACK_METHODS`) stays on one CPU device.
 
 **Dask**: pass a `distributed.Client` as `client` and the chunks go to its workers, each
 running the same jitted chunk function (`compute_chunk`); the results are identical to a
@@ -74,7 +76,7 @@ import numpy as np
 from . import diagnostics as dg
 from . import model
 from .io import MIN_POSITIONS, InputError
-from .solvers import METHODS, STATUS, Settings, solve
+from .solvers import METHODS, STATUS, Settings, compress, solve
 
 FLAGS = (
     "unreadable_input",
@@ -343,12 +345,15 @@ def _filler(m: int) -> np.ndarray:
 
 
 def _masked_median(x, mask):
-    """np.median of x[mask] (NaN when empty)."""
-    s = jnp.sort(jnp.where(mask, x, jnp.inf))
+    """np.median of x[mask] (NaN when empty). By ranks (an m × m comparison, which vmaps
+    into one fused loop) rather than a sort."""
+    m = x.shape[0]
+    i = jnp.arange(m)
+    before = (x[None, :] < x[:, None]) | ((x[None, :] == x[:, None]) & (i[None, :] < i[:, None]))
+    rank = jnp.sum(before & mask[None, :], axis=1)
     n = jnp.sum(mask)
-    lo = s[jnp.maximum((n - 1) // 2, 0)]
-    hi = s[jnp.maximum(n // 2, 0)]
-    return jnp.where(n > 0, (lo + hi) / 2, jnp.nan)
+    pick = lambda k: jnp.sum(jnp.where(mask & (rank == k), x, 0.0))
+    return jnp.where(n > 0, (pick(jnp.maximum((n - 1) // 2, 0)) + pick(n // 2)) / 2, jnp.nan)
 
 
 def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
@@ -375,8 +380,9 @@ def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
     # holds the batch's solver loops open.
     ys = jnp.where(refused, fill, y0)
     ms = use | refused
-    sol = solve(ys, ref, ms, method=method, settings=settings)
-    sm = dg.summary(sol.vector, ys, ref, ms, noise_sd)
+    problem = compress(ys, ref, ms)
+    sol = solve(ys, ref, ms, problem=problem, method=method, settings=settings)
+    sm = dg.summary(sol.vector, ys, ref, ms, noise_sd, problem)
     ident = model.Params.identity()
     nan = jnp.nan
     fit = lambda x: jnp.where(refused, nan, x)
@@ -406,12 +412,13 @@ def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
 #: XLA options for the chunk program on CPU: without YNNPACK fusions the many small batched
 #: dots of the solvers run ~20 % faster (measured with benchmarks/batch.py).
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
-#: Largest chunk per device when several CPU devices share the host's thread pool. jaxlib
-#: 0.10's batched LAPACK kernels (QR, SVD: every solver uses them) split a batch over that
-#: pool and block until it is done; when every pool thread is such a blocked kernel of some
-#: device, nothing is left to do the work and the program deadlocks (seen on 2 cores with
-#: 2 devices at 8 units per device; 4 never hung). One CPU device is never capped.
-CPU_MULTI_DEVICE_UNITS = 4
+#: Methods whose chunk program calls LAPACK (tests/test_batch.py checks this list against
+#: the compiled programs). On a CPU these run on one device: jaxlib 0.10's batched LAPACK
+#: kernels split a batch over the host's thread pool and block until it is done, and with
+#: several CPU devices sharing that pool they deadlock (seen on 2 cores with 2 devices at 8
+#: units per device). The other methods' programs are LAPACK-free (`_linalg`) and use
+#: every device.
+LAPACK_METHODS = ("thinshell",)
 
 
 def _is_cpu(devices) -> bool:
@@ -456,26 +463,21 @@ def compute_chunk(y, mask, reference, noise_sd, *, method: str, settings: Settin
                   devices=None) -> dict:
     """Run one chunk: y (c, m, 3), mask (c, m), reference and noise_sd (c,). Returns the
     per-unit outputs as numpy arrays. This is what a Dask worker runs (on its own devices)."""
-    run = _Sharded(method, settings, drop_invalid, _devices_for(devices, len(y)))
+    run = _Sharded(method, settings, drop_invalid, _devices_for(devices, len(y), method))
     return run.collect(run.launch(y, mask, reference, noise_sd))
 
 
-def _devices_for(devices, chunk: int) -> tuple:
+def _devices_for(devices, chunk: int, method: str) -> tuple:
     """The devices a chunk of `chunk` units is sharded over: all of them when the chunk
-    divides evenly (and, on CPU, is small enough per device), else the first."""
+    divides evenly (and the method may run on several CPU devices), else the first."""
     devices = tuple(jax.local_devices() if devices is None else devices)
-    n = len(devices)
-    if chunk % n or (n > 1 and _is_cpu(devices) and chunk // n > CPU_MULTI_DEVICE_UNITS):
+    if chunk % len(devices) or (method in LAPACK_METHODS and _is_cpu(devices)):
         devices = devices[:1]
     return devices
 
 
 def _units_per_call(chunk_size, devices) -> int:
-    n = len(devices)
-    c = chunk_size or CHUNK_PER_DEVICE * n
-    if n > 1 and _is_cpu(devices):
-        c = min(c, CPU_MULTI_DEVICE_UNITS * n)
-    return c
+    return chunk_size or CHUNK_PER_DEVICE * len(devices)
 
 
 # --- inputs -------------------------------------------------------------------------------
@@ -574,7 +576,7 @@ def calibrate_batch(positions, reference, *, method: str = "lm", mask=None, unit
         devs = ()
         chunk = _next_chunk(n, chunk_size or CHUNK_PER_DEVICE, 1)
     else:
-        devs = tuple(jax.local_devices() if devices is None else devices)
+        devs = _devices_for(devices, 0, method)
         chunk = _next_chunk(n, _units_per_call(chunk_size, devs), len(devs))
     mp = max(m, MIN_POSITIONS)  # at least nine rows, so that a stand-in unit is a problem
 
@@ -604,7 +606,7 @@ def calibrate_batch(positions, reference, *, method: str = "lm", mask=None, unit
         if client is not None:
             _run_dask(client, starts, load, store, kw, bar)
         else:
-            run = _Sharded(method, settings, drop_invalid, _devices_for(devs, chunk))
+            run = _Sharded(method, settings, drop_invalid, _devices_for(devs, chunk, method))
             pending = None  # one chunk in flight while the previous one is copied out
             for start in starts:
                 stop, args = load(start)

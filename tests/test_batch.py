@@ -15,6 +15,7 @@ import sys
 import textwrap
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -50,13 +51,15 @@ def _single(y, ref, method, mode="default"):
 
 # --- batch == calibrate ------------------------------------------------------------------
 
-#: Agreement with `calibrate`, in normalised parameters. LM, GN, Dogleg and the ellipsoid fit
-#: agree to 1e-10 (measured: ≤ 1e-10 for LM, ≤ 1e-15 for the others). BFGS minimises ½Σr² and
-#: Thin-Shell compares σ values: a scalar objective is flat to second order at its minimum,
-#: so rounding (which vmapping changes) moves their answer by up to ~1e-9 of the parameters
-#: (measured 1.5e-10 and 6.6e-10; each is that far from the least-squares optimum anyway).
-TOL = {"lm": 1e-10, "gn": 1e-10, "dogleg": 1e-10, "ellipsoid": 1e-10, "bfgs": 1e-8, "thinshell": 1e-8,
-       "faithful": 1e-8}
+#: Agreement with `calibrate`, in normalised parameters. LM, GN, Dogleg, BFGS and the
+#: ellipsoid fit agree to 1e-10 (measured: 2.7e-12 for LM, ≤ 4.4e-16 for the others: they
+#: run on the compressed problem, whose ten residuals do not depend on how the rows are
+#: padded). Thin-Shell compares σ values of the full residuals: σ is flat to second order at
+#: its minimum, so rounding (which the padding and vmapping change) moves its answer by up to
+#: ~sqrt(ε) of the parameters (measured 3.2e-10 default, 9.6e-11 faithful; each is that far
+#: from the least-squares optimum anyway): 1e-9 for it.
+TOL = {"lm": 1e-10, "gn": 1e-10, "dogleg": 1e-10, "ellipsoid": 1e-10, "bfgs": 1e-10, "thinshell": 1e-9,
+       "faithful": 1e-9}
 
 
 @pytest.fixture(scope="module")
@@ -197,15 +200,17 @@ def test_flag_names_are_documented():
 
 # --- files -------------------------------------------------------------------------------
 
-def _sample_rows(units):
-    """A raw-sample CSV table (unit, position, acc_*): 3 samples per position, interleaved."""
+def _sample_rows(units, extra_noise=0.0):
+    """A raw-sample CSV table (unit, position, acc_*): 3 samples per position, interleaved
+    (`extra_noise`: sd in mg added to every sample)."""
     cols = {"unit": [], "position": [], "acc_x": [], "acc_y": [], "acc_z": []}
     for name, seed in units:
         s = simulator.simulate(preset="adis16405-random", sensor="acc", seed=seed, per_sample=True, samples=3)
+        acc = s.acc + np.random.default_rng(seed).normal(scale=extra_noise, size=s.acc.shape)
         order = np.argsort(np.tile(np.arange(3), 36), kind="stable")  # sample-major: positions interleave
         cols["unit"] += [name] * len(order)
         cols["position"] += list(s.position[order])
-        for k, a in zip("xyz", s.acc[order].T):
+        for k, a in zip("xyz", acc[order].T):
             cols[f"acc_{k}"] += list(a)
     return {k: np.array(v) for k, v in cols.items()}
 
@@ -281,7 +286,9 @@ def test_cli_round_trip(write_columns, tmp_path, run_cli):
 
 
 def test_cli_step_limit_flags_not_converged(write_columns, tmp_path, run_cli):
-    path = write_columns("u.csv", _sample_rows([("SN1", 61)]))
+    # Noisy enough that one LM step from the ellipsoid fit does not reach the optimum (on
+    # the simulator's own noise it does, and then counts as converged).
+    path = write_columns("u.csv", _sample_rows([("SN1", 61)], extra_noise=60.0))
     out = tmp_path / "r.csv"
     code, stdout, err = run_cli("batch", path, "--reference", 1000, "--out", out, "--max-steps", 1)
     assert code == 1, err
@@ -355,3 +362,44 @@ def test_sharding_over_two_devices_gives_the_one_device_result(tmp_path):
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2 and out["same"]
     assert [f != 0 for f in out["flags"]] == [False, False, False, True, False, False, False]
+
+
+def test_lapack_methods_list_matches_the_compiled_programs():
+    """`LAPACK_METHODS` decides which methods may run on several CPU devices (LAPACK kernels
+    deadlock there): it must name exactly the methods whose chunk program calls LAPACK."""
+    import re
+
+    from jaxcal.solvers import METHODS, Settings
+
+    bm = batch
+
+    args = (jnp.ones((8, 12, 3)), jnp.ones((8, 12), bool), jnp.ones(8), jnp.ones(8))
+    calls = {}
+    for method in METHODS:
+        txt = bm._unit_function(method, Settings(), False, True).lower(*args).as_text()
+        calls[method] = bool(re.search(r"lapack", txt))
+    assert {m for m, uses in calls.items() if uses} == set(bm.LAPACK_METHODS)
+
+
+CORES_SCRIPT = textwrap.dedent("""
+    import json, sys
+    import jaxcal, jax
+    n = jaxcal.use_cpu_cores(int(sys.argv[1]))
+    again = jaxcal.use_cpu_cores(5)  # JAX is not initialised yet: the last call wins ...
+    count = jax.device_count()
+    late = jaxcal.use_cpu_cores(7)  # ... and after JAX's first computation nothing changes
+    print(json.dumps([n, again, count, late, jax.device_count()]))
+""")
+
+
+@pytest.mark.parametrize("xla_flags, expect", [
+    ("", [3, 5, 5, 5, 5]),
+    ("--xla_force_host_platform_device_count=2", [2, 2, 2, 2, 2]),  # an explicit choice is kept
+])
+def test_use_cpu_cores(xla_flags, expect):
+    env = {**os.environ, "XLA_FLAGS": xla_flags, "JAXCAL_CACHE_DIR": "off"}
+    env.pop("JAX_NUM_CPU_DEVICES", None)
+    proc = subprocess.run([sys.executable, "-c", CORES_SCRIPT, "3"], capture_output=True, text=True, env=env,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert json.loads(proc.stdout.strip().splitlines()[-1]) == expect

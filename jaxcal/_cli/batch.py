@@ -111,11 +111,13 @@ def run(args):
 
     import numpy as np
 
+    from .._config import use_cpu_cores
     from ..batch import QA, calibrate_batch, read_batch
     from ..io import save_json, write_csv
     from ..solvers import Settings
     from .calibrate import parse_reference
 
+    use_cpu_cores()  # one CPU device per core, before JAX's first computation (see jaxcal.batch)
     _check_options(args)
     inp = read_batch(args.input, args.sensor, drop_invalid=args.drop_invalid)
     if inp.dropped:
