@@ -214,6 +214,7 @@ def gradient_cosine(u, problem: Problem):
 # --- Levenberg–Marquardt ----------------------------------------------------------------------
 
 class _LMState(eqx.Module):
+    r: jax.Array  # the residuals at y
     f: jax.Array  # Σ r² at y
     lam: jax.Array  # damping, relative to diag(JᵀJ)
     nu: jax.Array  # growth factor of lam after a rejected step
@@ -245,11 +246,11 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         r, _ = fn(y, args)
-        return _LMState(f=jnp.sum(r * r), lam=jnp.asarray(1e-3), nu=jnp.asarray(2.0), done=jnp.asarray(False))
+        return _LMState(r=r, f=jnp.sum(r * r), lam=jnp.asarray(1e-3), nu=jnp.asarray(2.0), done=jnp.asarray(False))
 
     def step(self, fn, y, args, options, state, tags):
         res = lambda u: fn(u, args)[0]
-        r, J = res(y), jax.jacfwd(res)(y)
+        r, J = state.r, jax.jacfwd(res)(y)
         H = _linalg.gram(J)
         g = jnp.sum(J * r[:, None], axis=0)
         d = jnp.diagonal(H)
@@ -272,7 +273,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         exact = f <= options.get("n_residuals", r.size) * (64 * eps) ** 2
         done = ((small & accept) | floor) & ((_cosine(J, r) <= GTOL) | exact)
         y = jnp.where(accept, y2, y)
-        return y, _LMState(f=jnp.where(accept, f2, f), lam=lam, nu=nu, done=done), None
+        return y, _LMState(r=jnp.where(accept, r2, r), f=jnp.where(accept, f2, f), lam=lam, nu=nu, done=done), None
 
     def terminate(self, fn, y, args, options, state, tags):
         return state.done, optx.RESULTS.successful
