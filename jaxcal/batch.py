@@ -427,9 +427,36 @@ def _is_cpu(devices) -> bool:
 
 @functools.lru_cache(maxsize=None)
 def _unit_function(method: str, settings: Settings, drop_invalid: bool, cpu: bool):
-    """`_unit` vmapped over units and jitted (one program, run on each device's shard)."""
+    """`_unit` vmapped over units and jitted (one program, run on each device's shard). Its
+    outputs come packed into two arrays (`_pack`): fewer device-to-host copies per chunk."""
     f = jax.vmap(functools.partial(_unit, method=method, settings=settings, drop_invalid=drop_invalid))
-    return jax.jit(f, compiler_options=CPU_COMPILER_OPTIONS if cpu else None)
+    return jax.jit(lambda *a: _pack(f(*a)), compiler_options=CPU_COMPILER_OPTIONS if cpu else None)
+
+
+def _columns(kind):
+    """(name, first column, width) of the `_OUTPUTS` packed into the float or int array."""
+    cols, at = [], 0
+    for k, (shape, dtype) in _OUTPUTS.items():
+        if (np.dtype(dtype).kind == "f") == (kind == "f"):
+            w = int(np.prod(shape, dtype=int))
+            cols.append((k, at, w))
+            at += w
+    return cols
+
+
+def _pack(out: dict) -> tuple:
+    n = out["flags"].shape[0]
+    return tuple(jnp.concatenate([out[k].reshape(n, -1).astype(jnp.float64 if kind == "f" else jnp.int64)
+                                  for k, _, _ in _columns(kind)], axis=1) for kind in ("f", "i"))
+
+
+def _unpack(floats: np.ndarray, ints: np.ndarray) -> dict:
+    res = {}
+    for kind, a in (("f", floats), ("i", ints)):
+        for k, at, w in _columns(kind):
+            shape, dtype = _OUTPUTS[k]
+            res[k] = a[:, at:at + w].reshape((len(a), *shape)).astype(dtype)
+    return res
 
 
 class _Sharded:
@@ -456,7 +483,7 @@ class _Sharded:
     @staticmethod
     def collect(outs) -> dict:
         host = jax.device_get(outs)
-        return {k: np.concatenate([o[k] for o in host]) for k in host[0]}
+        return _unpack(*(np.concatenate([o[j] for o in host]) for j in range(2)))
 
 
 def compute_chunk(y, mask, reference, noise_sd, *, method: str, settings: Settings, drop_invalid: bool,
