@@ -2,7 +2,10 @@
 optimistix, on simulated ADIS16405 accelerometers; peak memory for a million units.
 
     python benchmarks/batch.py [--units 10000] [--scipy-sample 200] [--million 1000000]
-                               [--million-method ellipsoid] [--no-million]
+                               [--million-method ellipsoid] [--no-million] [--devices N]
+
+The batch runs on one CPU device per core (`jaxcal.use_cpu_cores`, as `jaxcal batch` does;
+`--devices N` to choose), the engine-alone line and the baselines on one device.
 
 Data: `--units` units drawn from data-sheet tolerances (`simulator.random_unit`), 36 paper
 positions each (`simulator.paper_rotations`, a pool of 64 jittered position sets), raw
