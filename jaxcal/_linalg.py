@@ -6,8 +6,8 @@ than a whole Levenberg–Marquardt solve). Written out as scalar expressions, th
 factorisations become a few fused element-wise loops over the unit axis when vmapped, and
 the programs contain no LAPACK call at all (which is also what lets several CPU devices run
 them side by side; see `jaxcal.batch`). For one unit they are as exact as LAPACK's
-(Cholesky and Householder QR are backward stable; `condition_number` agrees with an SVD to
-~1e-10).
+(Cholesky and Householder QR are backward stable; `condition_number` is within 3e-4 of an
+SVD here).
 
 Matrices are jnp arrays of static shape; the loops below are Python loops, unrolled at
 trace time.
@@ -124,9 +124,9 @@ def condition_number(A):
     """2-norm condition number σ_max / σ_min of an m × n matrix A (m ≥ n): R of a QR
     factorisation (same singular values), then the largest eigenvalues of Rᵀ R and of
     R⁻¹ R⁻ᵀ (`largest_eigenvalue`; R is inverted, never Rᵀ R, so nothing squares the
-    conditioning). Agrees with an SVD to ~1e-10 on calibration Jacobians
-    (tests/test_linalg.py), to a few digits when the two extreme singular values at either
-    end are nearly tied. ∞ when A is rank deficient."""
+    conditioning). Agrees with an SVD to 1e-6 when the extreme singular values are well
+    apart from their neighbours (tests/test_linalg.py) and to 3e-4 on calibration
+    Jacobians, where they crowd; never above the true value. ∞ when A is rank deficient."""
     R = qr_r(A)
     Rinv = solve_upper(R, jnp.eye(R.shape[1], dtype=A.dtype))
     big = largest_eigenvalue(gram(R))
