@@ -68,7 +68,7 @@ def sphere_fit(y, mask=None):
     w = jnp.ones(y.shape[0], y.dtype) if mask is None else mask.astype(y.dtype)
     c0, half = data_centre_radius(y, mask)
     s = jnp.mean(half)
-    x = (y - c0) / s  # centred and scaled for conditioning
+    x = jnp.where(w[:, None] > 0, (y - c0) / s, 0.0)  # centred and scaled; masked rows (maybe NaN) out
     A = jnp.concatenate([2 * x, jnp.ones((y.shape[0], 1), y.dtype)], axis=1) * w[:, None]
     # Normal equations of a well-conditioned 4-column problem (centred, scaled), written
     # out (`_linalg`): no LAPACK call per unit under vmap.

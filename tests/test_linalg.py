@@ -141,3 +141,19 @@ def test_planarity_and_crb_without_lapack_match_numpy(unit):
     info = (J / sd[:, None]).T @ (J / sd[:, None])  # the textbook sum over positions
     np.testing.assert_allclose(np.asarray(dg.crb_information(v, y, 1000.0, 0.9)), info, rtol=1e-8,
                                atol=1e-10 * np.abs(info).max())
+
+
+def test_masked_nan_rows_change_neither_the_sphere_fit_nor_the_solve(unit):
+    """Masked rows may hold NaN: the sphere fit (the Thin-Shell intervals, the LM's second
+    start candidate) used to read them and return NaN."""
+    from jaxcal import thinshell
+
+    y, _ = unit
+    yy = jnp.concatenate([y, jnp.full((4, 3), jnp.nan)])
+    mask = jnp.arange(len(yy)) < len(y)
+    for a, b in zip(thinshell.sphere_fit(yy, mask), thinshell.sphere_fit(y)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
+    for method in ("lm", "ellipsoid"):
+        a = np.asarray(solvers.solve(yy, 1000.0, mask, method=method).vector)
+        b = np.asarray(solvers.solve(y, 1000.0, method=method).vector)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10)
