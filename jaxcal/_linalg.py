@@ -77,8 +77,11 @@ def inverse_diagonal(A):
     return jnp.sum(Linv * Linv, axis=0)
 
 
-def matvec(A, x):
-    return A @ x
+def adjugate3(A):
+    """(adj A, det A) of a 3 × 3 matrix: A⁻¹ = adj A / det A, by cross products of the rows."""
+    r0, r1, r2 = A[0], A[1], A[2]
+    adj = jnp.stack([jnp.cross(r1, r2), jnp.cross(r2, r0), jnp.cross(r0, r1)], axis=1)
+    return adj, r0 @ jnp.cross(r1, r2)
 
 
 def qr_r(A):
@@ -117,7 +120,7 @@ def largest_eigenvalue(S, squarings: int = 6):
         P = P / jnp.trace(P)
         P = P @ P
     v = jnp.sum(P * jnp.sign(P[jnp.argmax(jnp.diagonal(P))])[None, :], axis=1)
-    return jnp.sum(v * matvec(S, v)) / jnp.sum(v * v)
+    return jnp.sum(v * (S @ v)) / jnp.sum(v * v)
 
 
 def condition_number(A):

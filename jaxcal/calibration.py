@@ -23,7 +23,7 @@ from . import diagnostics as dg
 from . import model
 from .io import calibration_record
 from . import _aot
-from .solvers import METHODS, STATUS, Settings, Solved, solve
+from .solvers import METHODS, STATUS, Settings, Solved, compress, solve
 
 _REASONS = {
     "converged": "converged",
@@ -194,8 +194,9 @@ def _core(method, settings, has_init, has_intervals):
         it = iter(extra)
         i = next(it) if has_init else None
         lo, hi = (next(it), next(it)) if has_intervals else (None, None)
-        out = solve(y, reference, None, i, lo, hi, method=method, settings=settings)
-        sm = dg.summary(out.vector, y, reference, None, noise_sd)
+        problem = compress(y, reference)  # shared by the solve and the summary
+        out = solve(y, reference, None, i, lo, hi, problem, method=method, settings=settings)
+        sm = dg.summary(out.vector, y, reference, None, noise_sd, problem)
         return tuple(out) + tuple(sm[k] for k in dg.SUMMARY_KEYS)
 
     return jax.jit(core)

@@ -67,8 +67,7 @@ def planarity(y, mask=None):
     C = _linalg.gram(X)
     C = C / jnp.trace(C)
     big = _linalg.largest_eigenvalue(C)
-    adj = jnp.stack([jnp.cross(C[1], C[2]), jnp.cross(C[2], C[0]), jnp.cross(C[0], C[1])])  # C⁻¹ · det C
-    det = C[0] @ jnp.cross(C[1], C[2])
+    adj, det = _linalg.adjugate3(C)  # C⁻¹ = adj / det
     small = det / _linalg.largest_eigenvalue(adj)  # 1 / λ_max(C⁻¹)
     return jnp.sqrt(jnp.maximum(small, 0.0) / big)
 
@@ -110,13 +109,12 @@ def crb_information(vector, y, reference, noise_sd, mask=None, problem=None):
     Computed through `model.quadric` (r_i = |y|² φ(x_i)·q(θ)): the sum is
     |y|⁴ Q'ᵀ (Σ_i φ_i φ_iᵀ / var_i) Q' with Q' = ∂q/∂θ, a 10 × 9 Jacobian, instead of
     one gradient per position."""
-    from .solvers import compress
+    from .solvers import compress, quadric_rows
 
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
     problem = compress(y, reference, ok) if problem is None else problem
     sd = noise_sd * residual_sd_factor(vector, y)
-    F = model.quadric_features((jnp.where(ok[:, None], y, 0.0) - problem.centre) / problem.scale)
-    Fw = jnp.where(ok[:, None], F / sd[:, None], 0.0)
+    Fw = jnp.where(ok[:, None], quadric_rows(y, ok, problem.centre, problem.scale) / sd[:, None], 0.0)
     Q = jax.jacfwd(lambda v: model.quadric(model.from_vector(v), reference, problem.centre, problem.scale))(vector)
     return jnp.asarray(reference) ** 4 * (Q.T @ _linalg.gram(Fw) @ Q)
 

@@ -116,9 +116,8 @@ class Problem(NamedTuple):
     with exactly the same sum of squares, Gauss–Newton matrix JᵀJ and gradient Jᵀr as the m
     original ones. The iterative solvers work on those: their cost no longer grows with m."""
 
-    y: jax.Array  # (m, 3) the positions (masked rows are never used)
     reference: jax.Array
-    mask: jax.Array  # (m,) bool
+    mask: jax.Array  # (m,) bool, the positions behind the ten residuals
     centre: jax.Array  # (3,) mean of the valid positions
     scale: jax.Array  # rms distance of the valid positions from the centre
     L: jax.Array  # (10, 10) lower-triangular, L Lᵀ = G
@@ -132,14 +131,21 @@ def compress(y, reference, mask=None) -> Problem:
     ys = jnp.where(mask[:, None], y, 0.0)
     centre = jnp.sum(ys, axis=0) / n
     scale = jnp.sqrt(jnp.sum(jnp.sum((ys - centre) ** 2, axis=1) * w) / n)
-    F = model.quadric_features((ys - centre) / scale) * w[:, None]
-    return Problem(y, reference, mask, centre, scale, _linalg.cholesky(_linalg.gram(F)))
+    F = quadric_rows(y, mask, centre, scale)
+    return Problem(reference, mask, centre, scale, _linalg.cholesky(_linalg.gram(F)))
+
+
+def quadric_rows(y, mask, centre, scale):
+    """φ((yᵢ − centre)/scale) (m, 10) of `model.quadric_features`, masked rows zero (they
+    may hold NaN)."""
+    x = jnp.where(mask[:, None], (y - centre) / scale, 0.0)
+    return jnp.where(mask[:, None], model.quadric_features(x), 0.0)
 
 
 def compressed_residuals(u, problem: Problem):
     """Lᵀ q(θ) (10,) at normalised parameters `u`: see `Problem`."""
     p = model.from_vector(_denormalise(u, problem.reference))
-    return _linalg.matvec(problem.L.T, model.quadric(p, problem.reference, problem.centre, problem.scale))
+    return problem.L.T @ model.quadric(p, problem.reference, problem.centre, problem.scale)
 
 
 def ellipsoid_fit(problem: Problem):
@@ -150,7 +156,8 @@ def ellipsoid_fit(problem: Problem):
     L = problem.L
     a = _linalg.solve_upper(L[:9, :9].T, L[9, :9])
     A = jnp.array([[a[0], a[3], a[4]], [a[3], a[1], a[5]], [a[4], a[5], a[2]]])
-    centre = -_solve3(A, a[6:9])
+    adj, det = _linalg.adjugate3(A)
+    centre = -(adj @ a[6:9]) / det  # NaN or ∞ when A is singular
     k = 1.0 + centre @ A @ centre
     S = (problem.reference / problem.scale) ** 2 * A / k  # (y − b)ᵀ S (y − b) = |y|²  in raw units
     # M with Mᵀ M = S and M lower-triangular: reverse the axes, take the ordinary Cholesky
@@ -164,14 +171,6 @@ def ellipsoid_fit(problem: Problem):
     alpha = jnp.array([M[1, 0] / sf[0], M[2, 0] / sf[0], M[2, 1] / sf[1]])
     bias = problem.centre + problem.scale * centre
     return jnp.concatenate([alpha, sf, bias])
-
-
-def _solve3(A, b):
-    """A⁻¹ b for a 3 × 3 A by cofactors (NaN or ∞ when A is singular)."""
-    c = jnp.cross
-    r0, r1, r2 = A[0], A[1], A[2]
-    adj = jnp.stack([c(r1, r2), c(r2, r0), c(r0, r1)], axis=1)  # adj(A) = columns of cross products
-    return adj @ b / (r0 @ c(r1, r2))
 
 
 def data_guess(y, reference, mask=None):
@@ -199,16 +198,19 @@ def initial_vector(y, reference, mask=None, problem: Problem | None = None):
 GTOL = 1e-6
 
 
-def _cosine(J, r):
-    den = jnp.sqrt(jnp.sum(J * J, axis=0) * jnp.sum(r * r))
-    return jnp.max(jnp.abs(jnp.sum(J * r[:, None], axis=0)) / jnp.where(den > 0, den, 1.0))
+def _cosine(g, colsq, f):
+    """max_j |J_jᵀ r| / (|J_j| |r|) from the gradient g = Jᵀr, the squared column norms
+    (the diagonal of JᵀJ) and f = |r|²."""
+    den = jnp.sqrt(colsq * f)
+    return jnp.max(jnp.abs(g) / jnp.where(den > 0, den, 1.0))
 
 
 def gradient_cosine(u, problem: Problem):
     """max_j |J_jᵀ r| / (|J_j| |r|) of the scaled residuals at normalised parameters `u`
     (computed on the compressed residuals, which have the same JᵀJ, Jᵀr and |r|)."""
     r = compressed_residuals(u, problem)
-    return _cosine(jax.jacfwd(compressed_residuals)(u, problem), r)
+    J = jax.jacfwd(compressed_residuals)(u, problem)
+    return _cosine(J.T @ r, jnp.sum(J * J, axis=0), jnp.sum(r * r))
 
 
 # --- Levenberg–Marquardt ----------------------------------------------------------------------
@@ -252,14 +254,14 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         res = lambda u: fn(u, args)[0]
         r, J = state.r, jax.jacfwd(res)(y)
         H = _linalg.gram(J)
-        g = jnp.sum(J * r[:, None], axis=0)
-        d = jnp.diagonal(H)
-        d = jnp.maximum(d, 1e-12 * jnp.max(d))
+        g = J.T @ r
+        colsq = jnp.diagonal(H)
+        d = jnp.maximum(colsq, 1e-12 * jnp.max(colsq))
         delta = -_linalg.spd_solve(H + jnp.diag(state.lam * d), g)
         y2 = y + delta
         r2 = res(y2)
         f, f2 = state.f, jnp.sum(r2 * r2)
-        pred = -(2 * jnp.sum(g * delta) + jnp.sum(delta * _linalg.matvec(H, delta)))
+        pred = -(2 * jnp.sum(g * delta) + jnp.sum(delta * (H @ delta)))
         rho = (f - f2) / jnp.where(pred > 0, pred, 1.0)
         accept = jnp.isfinite(f2) & (pred > 0) & (rho > 1e-4)
         lam = jnp.where(accept, state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), state.lam * state.nu)
@@ -271,7 +273,7 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         # nothing there, the fit is exact. The scale is the number of residuals behind the
         # compressed ones, or of the residuals themselves.
         exact = f <= options.get("n_residuals", r.size) * (64 * eps) ** 2
-        done = ((small & accept) | floor) & ((_cosine(J, r) <= GTOL) | exact)
+        done = ((small & accept) | floor) & ((_cosine(g, colsq, f) <= GTOL) | exact)
         y = jnp.where(accept, y2, y)
         return y, _LMState(r=jnp.where(accept, r2, r), f=jnp.where(accept, f2, f), lam=lam, nu=nu, done=done), None
 
@@ -294,7 +296,7 @@ class NormalCholesky(lx.AbstractLinearSolver):
     def compute(self, state, vector, options):
         A = state
         b, _ = jax.flatten_util.ravel_pytree(vector)
-        x = _linalg.spd_solve(_linalg.gram(A), jnp.sum(A * b[:, None], axis=0))
+        x = _linalg.spd_solve(_linalg.gram(A), A.T @ b)
         ok = jnp.all(jnp.isfinite(x))
         return x, lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular), {}
 
