@@ -114,8 +114,14 @@ def matrix(params: Params) -> Float[Array, "... 3 3"]:
 
 def apply(params: Params, y_m: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     """Eq. 5: the compensated platform vector of each raw reading `y_m`."""
-    M = matrix(params)
-    return jnp.einsum("...ij,...j->...i", M, y_m - params.bias)
+    # M u written out over its six nonzero entries, broadcasting as the einsum
+    # "...ij,...j->...i" would (no dot: under vmap on a CPU a batched 3 × 3 product is one
+    # library call per unit, several times the cost of these products).
+    sx, sy, sz = params.sf[..., 0], params.sf[..., 1], params.sf[..., 2]
+    u = y_m - params.bias
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    return jnp.stack([sx * u0, params.alpha_yx * sx * u0 + sy * u1,
+                      params.alpha_zx * sx * u0 + params.alpha_zy * sy * u1 + sz * u2], axis=-1)
 
 
 def invert(params: Params, y_p: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
