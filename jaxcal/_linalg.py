@@ -109,6 +109,14 @@ def gram(F):
     return F.T @ F
 
 
+def matmul(A, B):
+    """A @ B for small matrices, as a broadcast product and a sum rather than a dot: under
+    vmap on a CPU a batched dot of 9 × 9 matrices costs ~2× the element-wise loop (one
+    library call per matrix). Use it where the operands come out of element-wise code
+    (see `gram` for where a dot is the better choice)."""
+    return jnp.sum(A[:, :, None] * B[None, :, :], axis=1)
+
+
 def largest_eigenvalue(S, squarings: int = 6):
     """λ_max of a symmetric positive semidefinite S by repeated squaring: S^(2^k) (traces
     normalised) is all but rank one along the top eigenvector, whose Rayleigh quotient
@@ -118,7 +126,7 @@ def largest_eigenvalue(S, squarings: int = 6):
     P = S
     for _ in range(squarings):
         P = P / jnp.trace(P)
-        P = P @ P
+        P = matmul(P, P)
     v = jnp.sum(P * jnp.sign(P[jnp.argmax(jnp.diagonal(P))])[None, :], axis=1)
     return jnp.sum(v * (S @ v)) / jnp.sum(v * v)
 
