@@ -145,7 +145,8 @@ def quadric_rows(y, mask, centre, scale):
 def compressed_residuals(u, problem: Problem):
     """Lᵀ q(θ) (10,) at normalised parameters `u`: see `Problem`."""
     p = model.from_vector(_denormalise(u, problem.reference))
-    return problem.L.T @ model.quadric(p, problem.reference, problem.centre, problem.scale)
+    q = model.quadric(p, problem.reference, problem.centre, problem.scale)
+    return jnp.sum(problem.L * q[:, None], axis=0)  # Lᵀ q, element-wise: see _linalg.matmul
 
 
 def ellipsoid_fit(problem: Problem):
@@ -341,9 +342,11 @@ def _optimistix(method, problem: Problem, v0, s: Settings):
     # optimistix's trust regions can go on rejecting steps at the optimum once rounding
     # makes every step look uphill, and then report the step limit from the right answer.
     # MINPACK's gradient test settles it: at a least-squares optimum the residual is
-    # orthogonal to every Jacobian column.
-    at_optimum = gradient_cosine(sol.value, problem) <= GTOL
-    status = jnp.where((status == STATUS.index("max_steps")) & at_optimum, 0, status)
+    # orthogonal to every Jacobian column. (`LevenbergMarquardt` applies that test at every
+    # step and so stops at once at an optimum: not needed, and not paid for, there.)
+    if method != "lm":
+        at_optimum = gradient_cosine(sol.value, problem) <= GTOL
+        status = jnp.where((status == STATUS.index("max_steps")) & at_optimum, 0, status)
     # A "successful" solve that ended on non-finite numbers is not a calibration.
     status = jnp.where(jnp.all(jnp.isfinite(v)) | (status != 0), status, STATUS.index("nonfinite"))
     steps = sol.stats["num_steps"]
