@@ -344,20 +344,24 @@ def _filler(m: int) -> np.ndarray:
     return d[np.arange(m) % len(d)]
 
 
-def _masked_median(x, mask):
-    """np.median of x[mask] (NaN when empty). By ranks (an m × m comparison, which vmaps
-    into one fused loop) rather than a sort."""
-    m = x.shape[0]
-    i = jnp.arange(m)
-    before = (x[None, :] < x[:, None]) | ((x[None, :] == x[:, None]) & (i[None, :] < i[:, None]))
-    rank = jnp.sum(before & mask[None, :], axis=1)
-    n = jnp.sum(mask)
-    pick = lambda k: jnp.sum(jnp.where(mask & (rank == k), x, 0.0))
-    return jnp.where(n > 0, (pick(jnp.maximum((n - 1) // 2, 0)) + pick(n // 2)) / 2, jnp.nan)
+def median_norms(y, mask) -> np.ndarray:
+    """Median |y| over the valid, finite rows of each unit (NaN when there are none): the
+    number `check_inputs` compares with the reference, computed on the host (numpy, as
+    `check_inputs` does) while the device works on the previous chunk; a median is a sort,
+    which costs more per unit inside the vmapped program than on the host."""
+    y = np.asarray(y, dtype=float)
+    use = np.asarray(mask, dtype=bool) & np.all(np.isfinite(y), axis=-1)
+    with np.errstate(invalid="ignore"):
+        s = np.sort(np.where(use, np.linalg.norm(np.where(use[..., None], y, 0.0), axis=-1), np.inf), axis=-1)
+    n = use.sum(axis=-1)
+    i = np.arange(len(s))
+    lo, hi = s[i, np.maximum((n - 1) // 2, 0)], s[i, n // 2]  # (m ≥ 9 rows: MIN_POSITIONS)
+    return np.where(n > 0, (lo + hi) / 2, np.nan)
 
 
-def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
-    """Check, sanitise, fit and describe one unit (vmapped over units)."""
+def _unit(y, mask, reference, noise_sd, med, *, method, settings, drop_invalid):
+    """Check, sanitise, fit and describe one unit (vmapped over units); `med` is its
+    `median_norms`."""
     m = y.shape[0]
     finite = jnp.all(jnp.isfinite(y), axis=-1)
     use = mask & finite
@@ -370,7 +374,6 @@ def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
     # What check_inputs refuses, as flags.
     too_few = n < MIN_POSITIONS
     nonfinite = jnp.any(mask & ~finite) if not drop_invalid else jnp.asarray(False)
-    med = _masked_median(jnp.linalg.norm(y0, axis=-1), use)
     mismatch = ~ref_ok | ((n > 0) & ~(jnp.abs(med - ref) <= dg.REFERENCE_TOLERANCE * ref))
     pl = dg.planarity(y0, use)
     degenerate = ~too_few & ~(pl >= dg.PLANARITY_LIMIT)
@@ -411,7 +414,7 @@ def _unit(y, mask, reference, noise_sd, *, method, settings, drop_invalid):
 
 #: XLA options for the chunk program on CPU: without YNNPACK fusions the many small batched
 #: dots of the solvers run ~20 % faster (measured with benchmarks/batch.py).
-CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
 #: Methods whose chunk program calls LAPACK (tests/test_batch.py checks this list against
 #: the compiled programs). On a CPU these run on one device: jaxlib 0.10's batched LAPACK
 #: kernels split a batch over the host's thread pool and block until it is done, and with
@@ -491,7 +494,7 @@ def compute_chunk(y, mask, reference, noise_sd, *, method: str, settings: Settin
     """Run one chunk: y (c, m, 3), mask (c, m), reference and noise_sd (c,). Returns the
     per-unit outputs as numpy arrays. This is what a Dask worker runs (on its own devices)."""
     run = _Sharded(method, settings, drop_invalid, _devices_for(devices, len(y), method))
-    return run.collect(run.launch(y, mask, reference, noise_sd))
+    return run.collect(run.launch(y, mask, reference, noise_sd, median_norms(y, mask)))
 
 
 def _devices_for(devices, chunk: int, method: str) -> tuple:
@@ -637,7 +640,7 @@ def calibrate_batch(positions, reference, *, method: str = "lm", mask=None, unit
             pending = None  # one chunk in flight while the previous one is copied out
             for start in starts:
                 stop, args = load(start)
-                outs = run.launch(*args)
+                outs = run.launch(*args, median_norms(*args[:2]))  # while the last chunk runs
                 if pending is not None:
                     _finish(run, pending, store, bar)
                 pending = (start, stop, outs)

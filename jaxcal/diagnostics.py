@@ -51,7 +51,8 @@ def coverage(vectors, mask=None):
         # (no arctan: this runs for every unit of a batch).
         quadrants = [(a > 0) & (b < a) & (b >= -a), (b > 0) & (a <= b) & (a > -b),
                      (a < 0) & (b > a) & (b <= -a), (b < 0) & (a >= b) & (a < -b)]
-        rows.append(xp.stack([xp.sum(use & q) for q in quadrants]))
+        # int32 counts: summing booleans as int64 makes XLA convert every comparison first.
+        rows.append(xp.stack([xp.sum(use & q, dtype=xp.int32) for q in quadrants]))
     return xp.stack(rows)
 
 

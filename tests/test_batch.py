@@ -373,7 +373,7 @@ def test_lapack_methods_list_matches_the_compiled_programs():
 
     bm = batch
 
-    args = (jnp.ones((8, 12, 3)), jnp.ones((8, 12), bool), jnp.ones(8), jnp.ones(8))
+    args = (jnp.ones((8, 12, 3)), jnp.ones((8, 12), bool), jnp.ones(8), jnp.ones(8), jnp.ones(8))
     calls = {}
     for method in METHODS:
         txt = bm._unit_function(method, Settings(), False, True).lower(*args).as_text()
