@@ -50,7 +50,7 @@ import numpy as np
 
 import jaxcal
 from jaxcal import model, simulator, solvers
-from jaxcal.batch import CHUNK_PER_DEVICE, CPU_COMPILER_OPTIONS, calibrate_batch
+from jaxcal.batch import CHUNK_PER_DEVICE, calibrate_batch, cpu_compiler_options
 
 REF = simulator.GRAVITY_MG
 POSITION_SD = simulator.DATASHEET["acc"]["noise_sd"] / 10.0  # mean of 100 samples
@@ -108,7 +108,7 @@ def time_batch(y, repeat):
 def time_engine(y, repeat):
     """vmapped solvers.solve alone, in the batch's chunks (and with its compiler options),
     on one device."""
-    f = jax.jit(jax.vmap(lambda a: solvers.solve(a, REF, method="lm").vector), compiler_options=CPU_COMPILER_OPTIONS)
+    f = jax.jit(jax.vmap(lambda a: solvers.solve(a, REF, method="lm").vector), compiler_options=cpu_compiler_options())
     c = CHUNK_PER_DEVICE
     f(y[:c]).block_until_ready()
     times = []

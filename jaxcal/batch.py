@@ -412,9 +412,16 @@ def _unit(y, mask, reference, noise_sd, med, *, method, settings, drop_invalid):
     }
 
 
-#: XLA options for the chunk program on CPU: without YNNPACK fusions the many small batched
-#: dots of the solvers run ~20 % faster (measured with benchmarks/batch.py).
-CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_multi_thread_eigen": False}
+#: XLA options for the chunk program on CPU, each measured on 2 cores with 2 devices
+#: (benchmarks/batch.py and A/B runs of the chunk program in one process):
+#: without YNNPACK fusions the many small batched dots run ~20 % faster; XLA's older
+#: element-wise emitters compile the unrolled small linear algebra ~15 % faster than its
+#: fusion emitters (9.3 → 7.7 µs/unit); and with one device per core, Eigen's own threads
+#: in each device's dots only contend. They change results by rounding only (≤ 1e-15).
+#: Debug options come and go between XLA releases: `cpu_compiler_options()` keeps the ones
+#: this jaxlib accepts.
+CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False,
+                        "xla_cpu_multi_thread_eigen": False}
 #: Methods whose chunk program calls LAPACK (tests/test_batch.py checks this list against
 #: the compiled programs). On a CPU these run on one device: jaxlib 0.10's batched LAPACK
 #: kernels split a batch over the host's thread pool and block until it is done, and with
@@ -429,11 +436,25 @@ def _is_cpu(devices) -> bool:
 
 
 @functools.lru_cache(maxsize=None)
+def cpu_compiler_options() -> dict:
+    """The `CPU_COMPILER_OPTIONS` this jaxlib's CPU compiler knows (an unknown one is an
+    error at compile time): each is tried once on a trivial program."""
+    known = {}
+    for k, v in CPU_COMPILER_OPTIONS.items():
+        try:
+            jax.jit(lambda x: x + 1, compiler_options={k: v}).lower(1.0).compile()
+        except Exception:  # noqa: BLE001  (jaxlib raises its own runtime error types)
+            continue
+        known[k] = v
+    return known
+
+
+@functools.lru_cache(maxsize=None)
 def _unit_function(method: str, settings: Settings, drop_invalid: bool, cpu: bool):
     """`_unit` vmapped over units and jitted (one program, run on each device's shard). Its
     outputs come packed into two arrays (`_pack`): fewer device-to-host copies per chunk."""
     f = jax.vmap(functools.partial(_unit, method=method, settings=settings, drop_invalid=drop_invalid))
-    return jax.jit(lambda *a: _pack(f(*a)), compiler_options=CPU_COMPILER_OPTIONS if cpu else None)
+    return jax.jit(lambda *a: _pack(f(*a)), compiler_options=cpu_compiler_options() if cpu else None)
 
 
 def _columns(kind):

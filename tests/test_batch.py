@@ -364,6 +364,35 @@ def test_sharding_over_two_devices_gives_the_one_device_result(tmp_path):
     assert [f != 0 for f in out["flags"]] == [False, False, False, True, False, False, False]
 
 
+def test_median_norms_match_numpy_over_the_valid_finite_rows():
+    rng = np.random.default_rng(3)
+    y = rng.normal(size=(6, 11, 3))
+    mask = rng.random((6, 11)) > 0.3
+    mask[0] = True  # odd count
+    mask[1, :] = False  # none valid
+    mask[2, :4] = True
+    mask[2, 4:] = False  # even count
+    y[3, 2] = np.nan  # a non-finite row does not count, masked or not
+    mask[3, 2] = True
+    got = batch.median_norms(y, mask)
+    for i in range(6):
+        use = mask[i] & np.all(np.isfinite(y[i]), axis=1)
+        want = np.median(np.linalg.norm(y[i][use], axis=1)) if use.any() else np.nan
+        np.testing.assert_equal(got[i], want)
+
+
+def test_cpu_compiler_options_drop_what_this_jaxlib_does_not_know(monkeypatch):
+    monkeypatch.setattr(batch, "CPU_COMPILER_OPTIONS",
+                        {**batch.CPU_COMPILER_OPTIONS, "xla_cpu_no_such_option_anywhere": True})
+    batch.cpu_compiler_options.cache_clear()
+    try:
+        got = batch.cpu_compiler_options()
+        assert "xla_cpu_no_such_option_anywhere" not in got
+        assert got.get("xla_cpu_multi_thread_eigen") is False  # a real one is kept
+    finally:
+        batch.cpu_compiler_options.cache_clear()
+
+
 def test_lapack_methods_list_matches_the_compiled_programs():
     """`LAPACK_METHODS` decides which methods may run on several CPU devices (LAPACK kernels
     deadlock there): it must name exactly the methods whose chunk program calls LAPACK."""
