@@ -346,14 +346,17 @@ def _filler(m: int) -> np.ndarray:
 
 def median_norms(y, mask) -> np.ndarray:
     """Median |y| over the valid, finite rows of each unit (NaN when there are none): the
-    number `check_inputs` compares with the reference, computed on the host (numpy, as
-    `check_inputs` does) while the device works on the previous chunk; a median is a sort,
-    which costs more per unit inside the vmapped program than on the host."""
+    number `check_inputs` compares with the reference (the same arithmetic as its
+    `np.median(np.linalg.norm(y, axis=1))`), computed on the host while the device works
+    on the previous chunk; a median is a sort, which costs more per unit inside the vmapped
+    program than here. Written per component: numpy's reductions over an axis of length 3
+    cost more than the sort."""
     y = np.asarray(y, dtype=float)
-    use = np.asarray(mask, dtype=bool) & np.all(np.isfinite(y), axis=-1)
-    with np.errstate(invalid="ignore"):
-        s = np.sort(np.where(use, np.linalg.norm(np.where(use[..., None], y, 0.0), axis=-1), np.inf), axis=-1)
-    n = use.sum(axis=-1)
+    y0, y1, y2 = y[..., 0], y[..., 1], y[..., 2]
+    use = np.asarray(mask, dtype=bool) & np.isfinite(y0) & np.isfinite(y1) & np.isfinite(y2)
+    with np.errstate(invalid="ignore", over="ignore"):
+        s = np.sort(np.where(use, np.sqrt(y0 * y0 + y1 * y1 + y2 * y2), np.inf), axis=-1)
+    n = np.count_nonzero(use, axis=-1)
     i = np.arange(len(s))
     lo, hi = s[i, np.maximum((n - 1) // 2, 0)], s[i, n // 2]  # (m ≥ 9 rows: MIN_POSITIONS)
     return np.where(n > 0, (lo + hi) / 2, np.nan)
