@@ -32,7 +32,7 @@ otherwise, and one device runs one chunk at a time on (mostly) one core: for a b
 one CPU device per core before JAX's first computation — `jaxcal.use_cpu_cores()` (what
 `jaxcal batch` does), `jax.config.update("jax_num_cpu_devices", N)` or
 `XLA_FLAGS=--xla_force_host_platform_device_count=N` — ≈ 1.8× faster on 2 cores
-(25 → 14 µs a unit). Thin-Shell (`LAPACK_METHODS`) stays on one CPU device.
+(16 → 8–9 µs a unit: `python benchmarks/batch.py --devices 1` against its default). Thin-Shell (`LAPACK_METHODS`) stays on one CPU device.
 
 **Dask**: pass a `distributed.Client` as `client` and the chunks go to its workers, each
 running the same jitted chunk function (`compute_chunk`); the results are identical to a

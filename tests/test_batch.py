@@ -56,8 +56,12 @@ def _single(y, ref, method, mode="default"):
 #: run on the compressed problem, whose ten residuals do not depend on how the rows are
 #: padded). Thin-Shell compares σ values of the full residuals: σ is flat to second order at
 #: its minimum, so rounding (which the padding and vmapping change) moves its answer by up to
-#: ~sqrt(ε) of the parameters (measured 3.2e-10 default, 9.6e-11 faithful; each is that far
-#: from the least-squares optimum anyway): 1e-9 for it.
+#: ~sqrt(ε) of the parameters (measured 3.9e-10 default, 1.4e-10 faithful; each is that far
+#: from the least-squares optimum anyway): 1e-9 for it. Summing σ exactly (integer
+#: accumulation, order- and padding-free) did not close the gap (tried): XLA on a CPU
+#: contracts a·b + c into an FMA (checked) where both land in one fused kernel, the batched
+#: and single-unit programs fuse differently, and the sphere fit behind the initial
+#: intervals still came out an ulp apart; the search turns such ulps into ~1e-10.
 TOL = {"lm": 1e-10, "gn": 1e-10, "dogleg": 1e-10, "ellipsoid": 1e-10, "bfgs": 1e-10, "thinshell": 1e-9,
        "faithful": 1e-9}
 
