@@ -32,7 +32,8 @@ otherwise, and one device runs one chunk at a time on (mostly) one core: for a b
 one CPU device per core before JAX's first computation — `jaxcal.use_cpu_cores()` (what
 `jaxcal batch` does), `jax.config.update("jax_num_cpu_devices", N)` or
 `XLA_FLAGS=--xla_force_host_platform_device_count=N` — ≈ 1.8× faster on 2 cores
-(16 → 8–9 µs a unit: `python benchmarks/batch.py --devices 1` against its default). Thin-Shell (`LAPACK_METHODS`) stays on one CPU device.
+(16 → 8–9 µs a unit: `python benchmarks/batch.py --devices 1` against its default).
+Thin-Shell (`LAPACK_METHODS`) stays on one CPU device.
 
 **Dask**: pass a `distributed.Client` as `client` and the chunks go to its workers, each
 running the same jitted chunk function (`compute_chunk`); the results are identical to a
@@ -420,7 +421,7 @@ def _unit(y, mask, reference, noise_sd, med, *, method, settings, drop_invalid):
 #: without YNNPACK fusions the many small batched dots run ~20 % faster; XLA's older
 #: element-wise emitters compile the unrolled small linear algebra ~15 % faster than its
 #: fusion emitters (9.3 → 7.7 µs/unit); and with one device per core, Eigen's own threads
-#: in each device's dots only contend. They change results by rounding only (≤ 1e-15).
+#: in each device's dots only contend. They change results by rounding only (measured ≤ 4e-16).
 #: Debug options come and go between XLA releases: `cpu_compiler_options()` keeps the ones
 #: this jaxlib accepts.
 CPU_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_cpu_use_fusion_emitters": False,
