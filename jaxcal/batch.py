@@ -502,8 +502,11 @@ class _Sharded:
         self.fn = _unit_function(method, settings, drop_invalid, _is_cpu(devices))
         self.sharding = NamedSharding(Mesh(np.array(devices), ("units",)), P("units"))
 
-    def launch(self, *args):
-        """Start the chunk on every device (asynchronous); `collect` waits for it."""
+    def launch(self, y, mask, reference, noise_sd):
+        """Start the chunk on every device (asynchronous); `collect` waits for it. The
+        median |y| of each unit is computed here, on the host, while the devices may still
+        be running the previous chunk."""
+        args = (y, mask, reference, noise_sd, median_norms(y, mask))
         placed = [jax.device_put(a, self.sharding) for a in args]
         shards = [sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0) for x in placed]
         return [self.fn(*(s.data for s in per_device)) for per_device in zip(*shards)]
@@ -519,7 +522,7 @@ def compute_chunk(y, mask, reference, noise_sd, *, method: str, settings: Settin
     """Run one chunk: y (c, m, 3), mask (c, m), reference and noise_sd (c,). Returns the
     per-unit outputs as numpy arrays. This is what a Dask worker runs (on its own devices)."""
     run = _Sharded(method, settings, drop_invalid, _devices_for(devices, len(y), method))
-    return run.collect(run.launch(y, mask, reference, noise_sd, median_norms(y, mask)))
+    return run.collect(run.launch(y, mask, reference, noise_sd))
 
 
 def _devices_for(devices, chunk: int, method: str) -> tuple:
@@ -665,7 +668,7 @@ def calibrate_batch(positions, reference, *, method: str = "lm", mask=None, unit
             pending = None  # one chunk in flight while the previous one is copied out
             for start in starts:
                 stop, args = load(start)
-                outs = run.launch(*args, median_norms(*args[:2]))  # while the last chunk runs
+                outs = run.launch(*args)
                 if pending is not None:
                     _finish(run, pending, store, bar)
                 pending = (start, stop, outs)
