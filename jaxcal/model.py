@@ -114,9 +114,11 @@ def matrix(params: Params) -> Float[Array, "... 3 3"]:
 
 def apply(params: Params, y_m: Float[Array, "... 3"]) -> Float[Array, "... 3"]:
     """Eq. 5: the compensated platform vector of each raw reading `y_m`."""
-    # M u written out over its six nonzero entries, broadcasting as the einsum
-    # "...ij,...j->...i" would (no dot: under vmap on a CPU a batched 3 × 3 product is one
-    # library call per unit, several times the cost of these products).
+    # M u written out over its six nonzero entries (those of `matrix`), broadcasting as the
+    # einsum "...ij,...j->...i" would (no dot: under vmap on a CPU a batched 3 × 3 product is
+    # one library call per unit, several times the cost of these products). Built from
+    # `matrix(params)` instead — a broadcast product, or its lower triangle indexed — the
+    # Thin-Shell search's σ ran 2× slower (`jaxcal compare --methods thinshell`).
     sx, sy, sz = params.sf[..., 0], params.sf[..., 1], params.sf[..., 2]
     u = y_m - params.bias
     u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
