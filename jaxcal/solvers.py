@@ -233,7 +233,8 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     by the gain ratio (Nielsen's rule), and stops when
 
     * an accepted step is below `atol + rtol · max|y|` (max norm), or the predicted
-      reduction of Σ r² is at rounding level (no step can improve the fit), **and**
+      reduction of Σ r² is at rounding level (no step can improve the fit; that last step
+      is taken without the gain test, whose ratio is then noise), **and**
     * MINPACK's gradient test holds (`GTOL`), or the residuals are at rounding level (an
       exact fit; pass `options={"n_residuals": m}` when the residuals are compressed ones of
       m): a stop away from an optimum is never called converged; it runs on to `max_steps`.
@@ -264,12 +265,15 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
         f, f2 = state.f, jnp.sum(r2 * r2)
         pred = -(2 * jnp.sum(g * delta) + jnp.sum(delta * (H @ delta)))
         rho = (f - f2) / jnp.where(pred > 0, pred, 1.0)
-        accept = jnp.isfinite(f2) & (pred > 0) & (rho > 1e-4)
+        eps = jnp.finfo(f.dtype).eps
+        floor = pred <= 4 * eps * f
+        # At the floor the gain ratio is rounding noise: the step is taken on the model's
+        # word (it comes from the gradient, which rounding enters only linearly), so that
+        # the last step does not depend on which way a comparison of noise fell.
+        accept = jnp.isfinite(f2) & (pred > 0) & ((rho > 1e-4) | floor)
         lam = jnp.where(accept, state.lam * jnp.maximum(1 / 3, 1 - (2 * rho - 1) ** 3), state.lam * state.nu)
         nu = jnp.where(accept, 2.0, 2 * state.nu)
-        eps = jnp.finfo(f.dtype).eps
         small = jnp.max(jnp.abs(delta)) <= self.atol + self.rtol * jnp.max(jnp.abs(y))
-        floor = pred <= 4 * eps * f
         # Residuals at rounding level (data on an exact ellipsoid): the gradient test means
         # nothing there, the fit is exact. The scale is the number of residuals behind the
         # compressed ones, or of the residuals themselves.
