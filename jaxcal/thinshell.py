@@ -30,7 +30,11 @@ Two modes:
   1–20 % above the optimum after 20 000 evaluations on a 40° cap of accelerometer
   positions), so the re-opened intervals lie along the principal axes of the local
   curvature of Σ r². The criterion (σ, eq. 7) and the min/mean/max halving rule are the
-  paper's; the search directions of the re-opened rounds are this implementation's.
+  paper's; the search directions of the re-opened rounds are this implementation's, and so
+  is the finish (`finish`): comparisons of σ values place a flat minimum only to ~1e-10 of
+  the parameters (σ's rounding noise), and where in that ball they land depends on how the
+  program was compiled (one unit, a batch, a chunk size); two Gauss–Newton steps along the
+  same axes end at the least-squares optimum to ~1e-12 in every program.
 
 Everything is `lax` loops: jit-compiled, vmap-able over units, no Python loop over steps.
 """
@@ -49,6 +53,11 @@ from . import _linalg, model
 ANGLE_HALF_WIDTH = math.radians(3.0)
 SF_HALF_WIDTH = 0.10
 BIAS_HALF_WIDTH = 0.25  # × data radius
+# The finish of the default mode (see `search`): Gauss–Newton steps along the principal
+# axes, each kept unless it raises σ by more than FINISH_RTOL (far above σ's rounding noise,
+# ~1e-13 relative, so a step at the optimum is never refused on noise).
+FINISH_STEPS = 2
+FINISH_RTOL = 1e-9
 
 
 def data_centre_radius(y, mask=None):
@@ -116,11 +125,13 @@ def faithful(y, reference, lo, hi, mask=None, *, sweeps: int, rtol: float = 1e-9
     return k, closed, 3 * n * sweeps
 
 
-def principal_directions(k, y, reference, mask=None):
-    """Search directions for the re-opened rounds: the principal axes of the Gauss–Newton
-    curvature of Σ r² at `k`, each scaled so that a unit step along it changes the local
-    quadratic model of Σ r² by one. (SVD of the Jacobian with the biases in units of |y|,
-    for conditioning; a direction the data do not determine is left out, i.e. zero.)"""
+def principal_axes(k, y, reference, mask=None):
+    """The principal axes of the Gauss–Newton curvature of Σ r² at `k`, and where the local
+    model puts the minimum along each. Returns `(D, t)`: the rows of D (9, 9) are the
+    directions, each scaled so that a unit step along it changes the local quadratic model
+    of Σ r² by one; t (9,) the model's minimum along each row (k + tᵀD is the Gauss–Newton
+    step). (SVD of the Jacobian with the biases in units of |y|, for conditioning; a
+    direction the data do not determine is left out, i.e. zero.)"""
     scale = jnp.concatenate([jnp.ones(6), jnp.full(3, reference)])
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
 
@@ -128,20 +139,44 @@ def principal_directions(k, y, reference, mask=None):
         return jnp.where(ok, model.residuals(model.from_vector(u * scale), y, reference), 0.0)
 
     J = jax.jacfwd(r)(k / scale)
-    _, S, Vt = jnp.linalg.svd(J, full_matrices=False)
+    U, S, Vt = jnp.linalg.svd(J, full_matrices=False)
     keep = S > 1e-12 * S[0]
-    return (Vt * scale[None, :]) * jnp.where(keep, 1.0 / jnp.where(keep, S, 1.0), 0.0)[:, None]
+    D = (Vt * scale[None, :]) * jnp.where(keep, 1.0 / jnp.where(keep, S, 1.0), 0.0)[:, None]
+    return D, jnp.where(keep, -(U.T @ r(k / scale)), 0.0)
+
+
+def finish(k, y, reference, mask=None, *, steps: int):
+    """`steps` Gauss–Newton steps from `k`, each the minimum of the local model along every
+    principal axis (`principal_axes`), each kept unless it raises σ by more than
+    `FINISH_RTOL` (relative). The σ comparisons of the search cannot place the minimum
+    closer than σ's rounding noise allows: its residuals cancel |ŷ|² against |y|², ~1e-13
+    of σ, which the flat minimum turns into ~1e-10 of the parameters, and the same data in
+    a differently compiled program (a batch, another chunk size) land elsewhere in that
+    ball. A step computed from the derivative takes rounding in only linearly: it ends at
+    the least-squares optimum to ~1e-12, the same in every program."""
+    sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
+
+    def step(_, carry):
+        k, s = carry
+        D, t = principal_axes(k, y, reference, mask)
+        k2 = k + t @ D
+        s2 = sig(k2)
+        take = s2 <= s * (1 + FINISH_RTOL)  # False on NaN
+        return jnp.where(take, k2, k), jnp.where(take, s2, s)
+
+    return lax.fori_loop(0, steps, step, (k, sig(k)))[0]
 
 
 def search(y, reference, lo, hi, mask=None, *, rounds: int, sweeps: int, shrink: float,
            faithful_sweeps: int, rtol: float = 1e-9):
     """The default mode: the faithful search within (lo, hi), then `rounds` rounds that
     re-open the intervals around the estimate and halve them along the principal axes of
-    the local curvature (`principal_directions`), the initial width of round r being
+    the local curvature (`principal_axes`), the initial width of round r being
     ‖r(k)‖ · shrink^r (a step of ‖r‖ along a unit direction spans all of the reachable
     decrease of Σ r²). Along principal axes the correlated parameters no longer make the
     narrow valleys in which steps along single parameters zig-zag, so a few rounds reach the
-    least-squares optimum even on poorly conditioned data.
+    least-squares optimum even on poorly conditioned data, to the resolution of σ's
+    rounding; `finish` then takes the last ~1e-10 by Gauss–Newton steps along the same axes.
 
     Returns `(vector, converged, sweeps_done, sigma_evaluations)`; `converged` means the
     last round lowered σ by less than `rtol` (relative)."""
@@ -152,7 +187,7 @@ def search(y, reference, lo, hi, mask=None, *, rounds: int, sweeps: int, shrink:
 
     def one_round(r, carry):
         k, s_prev, s_last = carry
-        D = principal_directions(k, y, reference, mask)
+        D, _ = principal_axes(k, y, reference, mask)
         res = jnp.where(ok, model.residuals(model.from_vector(k), y, reference), 0.0)
         w = jnp.full(n, jnp.linalg.norm(res) * shrink**r)
 
@@ -167,4 +202,6 @@ def search(y, reference, lo, hi, mask=None, *, rounds: int, sweeps: int, shrink:
     s0 = sig(k)
     k, s_prev, s_last = lax.fori_loop(0, rounds, one_round, (k, s0, s0))
     converged = ((s_prev - s_last) <= rtol * s_prev) & jnp.all(jnp.isfinite(k))
-    return k, converged, faithful_sweeps + rounds * sweeps, ev0 + 3 * n * rounds * sweeps
+    k = finish(k, y, reference, mask, steps=FINISH_STEPS)
+    return (k, converged, faithful_sweeps + rounds * sweeps,
+            ev0 + 3 * n * rounds * sweeps + rounds + 2 + FINISH_STEPS)

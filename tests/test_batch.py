@@ -52,17 +52,17 @@ def _single(y, ref, method, mode="default"):
 # --- batch == calibrate ------------------------------------------------------------------
 
 #: Agreement with `calibrate`, in normalised parameters. LM, GN, Dogleg, BFGS and the
-#: ellipsoid fit agree to 1e-10 (measured: 2.7e-12 for LM, ≤ 4.4e-16 for the others: they
-#: run on the compressed problem, whose ten residuals do not depend on how the rows are
-#: padded). Thin-Shell compares σ values of the full residuals: σ is flat to second order at
-#: its minimum, so rounding (which the padding and vmapping change) moves its answer by up to
-#: ~sqrt(ε) of the parameters (measured 3.9e-10 default, 1.4e-10 faithful; each is that far
-#: from the least-squares optimum anyway): 1e-9 for it. Summing σ exactly (integer
-#: accumulation, order- and padding-free) did not close the gap (tried): XLA on a CPU
-#: contracts a·b + c into an FMA (checked) where both land in one fused kernel, the batched
-#: and single-unit programs fuse differently, and the sphere fit behind the initial
-#: intervals still came out an ulp apart; the search turns such ulps into ~1e-10.
-TOL = {"lm": 1e-10, "gn": 1e-10, "dogleg": 1e-10, "ellipsoid": 1e-10, "bfgs": 1e-10, "thinshell": 1e-9,
+#: ellipsoid fit run on the compressed problem, whose ten residuals do not depend on how the
+#: rows are padded (measured: 2.7e-12 for LM, ≤ 4.4e-16 for the others); default Thin-Shell
+#: ends with Gauss–Newton steps (`thinshell.finish`), measured 1.3e-16. The *faithful*
+#: Thin-Shell mode is the paper's search as printed and has no such finish: its σ
+#: comparisons place a flat minimum only to σ's rounding noise (~1e-13 of σ: the residuals
+#: cancel |ŷ|² against |y|²), ~1e-10 of the parameters, and the batched and single-unit
+#: programs, compiled differently (XLA contracts a·b + c into FMAs where it fuses them, and
+#: sums in a shape-dependent order), land at different points of that ball: measured
+#: 1.7e-10 unpadded, 2.3e-10 padded over 20 units, 3e-3 from the optimum where it stalls.
+#: 1e-9 for it.
+TOL = {"lm": 1e-10, "gn": 1e-10, "dogleg": 1e-10, "ellipsoid": 1e-10, "bfgs": 1e-10, "thinshell": 1e-10,
        "faithful": 1e-9}
 
 
@@ -108,6 +108,31 @@ def test_batch_equals_calibrate_and_masked_rows_are_ignored(padded_units, method
         assert a["diagnostics"]["coverage_after"] == b["diagnostics"]["coverage_after"]
         assert a["diagnostics"]["warnings"] == b["diagnostics"]["warnings"]
         np.testing.assert_allclose(a["crb_sd"]["b_x"], b["crb_sd"]["b_x"], rtol=1e-6)
+
+
+def _cap(seed):
+    """Accelerometer readings on a ±40° cap of pitch and roll: the Jacobian's condition
+    number ≈ 400 (≈ 3 on the paper's protocol), Σ r² flat along its weak direction."""
+    rng = np.random.default_rng(seed)
+    C = simulator.rotation(rng.uniform(0, 360, 36), rng.uniform(-40, 40, 36), rng.uniform(-40, 40, 36))
+    return simulator.simulate(preset="adis16405-random", sensor="acc", rotations=C, seed=seed).acc
+
+
+@pytest.mark.parametrize("method", ["lm", "thinshell"])
+def test_batch_equals_calibrate_on_poorly_conditioned_units(method):
+    """Where Σ r² is flat, a last step whose gain is rounding noise was taken in one program
+    and refused in the other (LM measured 8e-9 apart, seeds 16, 22, 26 before
+    `LevenbergMarquardt` took the step at the floor), and Thin-Shell's comparisons wandered
+    1e-8 (before `thinshell.finish`). Seeds whose Thin-Shell converges (on half of such caps
+    it does not, and says so)."""
+    seeds = (16, 22, 26, 27) if method == "lm" else (14, 15, 19, 21)
+    ys = [_cap(s) for s in seeds]
+    r = calibrate_batch(np.stack(ys), 1000.0, method=method)
+    singles = [_single(a, 1000.0, method) for a in ys]
+    assert r.converged.all() and all(c.converged for c in singles)
+    v = np.array([model.to_vector(c.params) for c in singles])
+    diff = np.abs(_normalised(r.vector, 1000.0) - _normalised(v, 1000.0))
+    assert diff.max() <= 1e-10, diff.max(axis=1)
 
 
 def test_a_list_of_units_is_padded_and_a_unit_does_not_depend_on_its_neighbours():

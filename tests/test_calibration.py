@@ -8,6 +8,7 @@ import json
 import math
 import warnings
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.optimize import least_squares
@@ -48,7 +49,7 @@ def problem(request):
     f = lambda v: np.asarray(model.residuals(model.from_vector(v), y, ref))
     ls = least_squares(f, np.asarray(truth), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=10000)
     sigma_ref = float(model.sigma(model.from_vector(ls.x), y, ref))
-    return dict(name=request.param, y=y, ref=ref, truth=np.asarray(truth), pos_sd=pos_sd, sigma_ref=sigma_ref)
+    return dict(name=request.param, y=y, ref=ref, truth=np.asarray(truth), pos_sd=pos_sd, sigma_ref=sigma_ref, x_ref=ls.x)
 
 
 def _fit(problem, method, mode="default"):
@@ -69,6 +70,36 @@ def test_reaches_least_squares_optimum_and_truth(problem, method):
     crb[:3] = np.radians(crb[:3])
     z = (est - problem["truth"]) / crb
     assert np.all(np.abs(z) < 4), dict(zip(model.PARAM_KEYS, np.round(z, 2)))
+
+
+def _normalised(v, ref):
+    """Angles (rad), scale factors, bias / |y|: the scale of the solvers' tolerances."""
+    v = np.array(v, dtype=float)
+    v[6:] /= ref
+    return v
+
+
+def test_thinshell_finish_keeps_a_step_that_lowers_sigma_and_refuses_one_that_raises_it():
+    """`thinshell.finish`, the end of the default mode: Gauss–Newton steps along the
+    principal axes, each kept only if σ does not rise (beyond `FINISH_RTOL`)."""
+    from jaxcal import thinshell
+
+    sim = simulator.simulate(preset="adis16405-random", sensor="acc", seed=1)
+    y, ref = jnp.asarray(sim.acc), 1000.0
+    best = np.asarray(model.to_vector(jaxcal.calibrate(sim.acc, ref, method="lm").params))
+    sig = lambda v: float(model.sigma(model.from_vector(v), y, ref))
+    finish = lambda k: np.asarray(thinshell.finish(jnp.asarray(k), y, ref, steps=2))
+    # Near the optimum: the steps are taken and end on it.
+    near = best * (1 + 1e-6 * np.arange(1, 10))
+    assert np.abs(_normalised(finish(near), ref) - _normalised(best, ref)).max() <= 1e-10
+    # Far from it (biases 100s of mg out, scale factors 40 % off) a Gauss–Newton step
+    # overshoots (σ would rise by 18 %): the finish stays where it was.
+    far = best.copy()
+    far[3:6] *= [1.4, 0.7, 1.2]
+    far[6:] += [300.0, -250.0, 400.0]
+    D, t = thinshell.principal_axes(jnp.asarray(far), y, ref)
+    assert sig(far + np.asarray(t @ D)) > 1.1 * sig(far)  # the step the finish must refuse
+    np.testing.assert_array_equal(finish(far), far)
 
 
 def test_ellipsoid_baseline_is_close_but_not_the_optimum(problem):
