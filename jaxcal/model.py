@@ -144,6 +144,43 @@ def residuals(params: Params, y_m: Float[Array, "m 3"], reference) -> Float[Arra
     return jnp.sum(y_p * y_p, axis=-1) - jnp.asarray(reference) ** 2
 
 
+def residuals_about(base: Params, delta: Params, y_m: Float[Array, "m 3"], reference) -> Float[Array, " m"]:
+    """`residuals` at base + delta, with the change from base computed from `delta` itself.
+
+    |ŷ|² − |y|² cancels two numbers of size |y|², so `residuals` carries rounding of
+    ε|y|² (≈ 1e-13 of σ for a magnetometer), which changes from point to point like noise.
+    Here r = r(base) + Δr, with Δŷ = ΔM (y − b) + M Δ(y − b) and Δr = Δŷ · (2ŷ + Δŷ) from
+    the parameter differences: the rounding of r(base) is the same at every delta, and Δr
+    is exact to ε|Δr|. So σ at nearby points can be compared to ε of σ, which is what an
+    interval search on σ needs (`jaxcal.thinshell`)."""
+    a = [base.alpha_yx, base.alpha_zx, base.alpha_zy]
+    da = [delta.alpha_yx, delta.alpha_zx, delta.alpha_zy]
+    s = [base.sf[..., i] for i in range(3)]
+    ds = [delta.sf[..., i] for i in range(3)]
+
+    def d_product(x, dx, z, dz):  # Δ(x z) from x, z and their changes
+        return x * dz + dx * z + dx * dz
+
+    u = y_m - base.bias  # the data about the base point, the same at every delta
+    du = -delta.bias
+    u0, u1, u2 = u[..., 0], u[..., 1], u[..., 2]
+    du0, du1, du2 = du[..., 0], du[..., 1], du[..., 2]
+    # M = T · SF (lower-triangular, `matrix`) and its change ΔM.
+    m10, m20, m21 = a[0] * s[0], a[1] * s[0], a[2] * s[1]
+    d10, d20, d21 = d_product(a[0], da[0], s[0], ds[0]), d_product(a[1], da[1], s[0], ds[0]), d_product(a[2], da[2], s[1], ds[1])
+    y0 = s[0] * u0
+    y1 = m10 * u0 + s[1] * u1
+    y2 = m20 * u0 + m21 * u1 + s[2] * u2
+    # Δŷ = ΔM u + (M + ΔM) Δu
+    dy0 = ds[0] * u0 + (s[0] + ds[0]) * du0
+    dy1 = d10 * u0 + ds[1] * u1 + (m10 + d10) * du0 + (s[1] + ds[1]) * du1
+    dy2 = (d20 * u0 + d21 * u1 + ds[2] * u2
+           + (m20 + d20) * du0 + (m21 + d21) * du1 + (s[2] + ds[2]) * du2)
+    r0 = y0 * y0 + y1 * y1 + y2 * y2 - jnp.asarray(reference) ** 2
+    dr = dy0 * (2 * y0 + dy0) + dy1 * (2 * y1 + dy1) + dy2 * (2 * y2 + dy2)
+    return r0 + dr
+
+
 def _count(y_m, mask):
     if mask is None:
         return y_m.shape[-2]
@@ -154,7 +191,16 @@ def sigma(params: Params, y_m: Float[Array, "m 3"], reference, mask=None) -> Flo
     """σ of eq. 7: sqrt(Σ (|ŷ_i|² − |y|²)² / (m − 1)), in units².
 
     `mask` (m,) of 0/1 marks the positions that count (for padded batches)."""
-    r = residuals(params, y_m, reference)
+    return _sigma(residuals(params, y_m, reference), y_m, mask)
+
+
+def sigma_about(base: Params, delta: Params, y_m: Float[Array, "m 3"], reference, mask=None) -> Float[Array, ""]:
+    """σ of eq. 7 at base + delta from `residuals_about`: equal to `sigma` to rounding, but
+    its rounding is ε of σ rather than ε|y|²/σ of it, so nearby points compare reliably."""
+    return _sigma(residuals_about(base, delta, y_m, reference), y_m, mask)
+
+
+def _sigma(r, y_m, mask):
     if mask is not None:
         r = jnp.where(mask, r, 0.0)
     return jnp.sqrt(jnp.sum(r * r, axis=-1) / (_count(y_m, mask) - 1))

@@ -31,10 +31,17 @@ Two modes:
   positions), so the re-opened intervals lie along the principal axes of the local
   curvature of Σ r². The criterion (σ, eq. 7) and the min/mean/max halving rule are the
   paper's; the search directions of the re-opened rounds are this implementation's, and so
-  is the finish (`finish`): comparisons of σ values place a flat minimum only to ~1e-10 of
-  the parameters (σ's rounding noise), and where in that ball they land depends on how the
-  program was compiled (one unit, a batch, a chunk size); two Gauss–Newton steps along the
-  same axes end at the least-squares optimum to ~1e-12 in every program.
+  is the finish (`finish`): two Gauss–Newton steps along the same axes, which end at the
+  least-squares optimum to rounding.
+
+Both modes compare σ at points that differ by ever smaller offsets, so σ is evaluated about
+a fixed point (`model.sigma_about`: its rounding is ε of σ, where `model.sigma`'s jumps by
+~1e-13 of σ from point to point, as |ŷ|² − |y|² cancels). Even so, comparisons place a flat
+minimum only to ~√ε of the parameters' scale, and where in that ball a run lands depends on
+how the program was compiled (one unit, a batch, a chunk size). Measured, batch against
+single unit, over 260 units (160 magnetometers, 100 accelerometers): in `faithful` mode a
+median 7e-12 of the parameters, all but one within 1e-10 and that one at 1.3e-10; in
+`default` mode, after the finish, at most 2.6e-16.
 
 Everything is `lax` loops: jit-compiled, vmap-able over units, no Python loop over steps.
 """
@@ -54,8 +61,8 @@ ANGLE_HALF_WIDTH = math.radians(3.0)
 SF_HALF_WIDTH = 0.10
 BIAS_HALF_WIDTH = 0.25  # × data radius
 # The finish of the default mode (see `search`): Gauss–Newton steps along the principal
-# axes, each kept unless it raises σ by more than FINISH_RTOL (far above σ's rounding noise,
-# ~1e-13 relative, so a step at the optimum is never refused on noise).
+# axes, each kept unless it raises σ by more than FINISH_RTOL (far above σ's rounding, so a
+# step at the optimum is never refused on noise).
 FINISH_STEPS = 2
 FINISH_RTOL = 1e-9
 
@@ -111,18 +118,27 @@ def _halve(sig, k, d, w):
 def faithful(y, reference, lo, hi, mask=None, *, sweeps: int, rtol: float = 1e-9):
     """The search as printed: one interval per parameter, sweeps over the nine in order,
     intervals only shrink. Returns `(vector, closed, sigma_evaluations)`."""
-    sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
     k0, w0 = (lo + hi) / 2, (hi - lo) / 2
+    sig = _sigma_about(k0, y, reference, mask)
     n = k0.shape[-1]
 
     def step(j, carry):
-        k, w = carry
-        k = _halve(sig, k, jax.nn.one_hot(j, n, dtype=k.dtype), w[j])
-        return k, w.at[j].multiply(0.5)
+        d, w = carry
+        d = _halve(sig, d, jax.nn.one_hot(j, n, dtype=d.dtype), w[j])
+        return d, w.at[j].multiply(0.5)
 
-    k, w = lax.fori_loop(0, sweeps, lambda _, c: lax.fori_loop(0, n, step, c), (k0, w0))
+    d, w = lax.fori_loop(0, sweeps, lambda _, c: lax.fori_loop(0, n, step, c), (jnp.zeros_like(k0), w0))
+    k = k0 + d
     closed = jnp.all(w <= rtol * w0) & jnp.all(jnp.isfinite(k))
     return k, closed, 3 * n * sweeps
+
+
+def _sigma_about(k0, y, reference, mask):
+    """d ↦ σ at k0 + d (`model.sigma_about`): the searches move an offset d from a fixed
+    point, so that σ at nearby points compares to ε of σ, not to the ~1e-13 of σ by which
+    `model.sigma`'s rounding jumps from point to point."""
+    base = model.from_vector(k0)
+    return lambda d: model.sigma_about(base, model.from_vector(d), y, reference, mask)
 
 
 def principal_axes(k, y, reference, mask=None):
@@ -148,12 +164,12 @@ def principal_axes(k, y, reference, mask=None):
 def finish(k, y, reference, mask=None, *, steps: int):
     """`steps` Gauss–Newton steps from `k`, each the minimum of the local model along every
     principal axis (`principal_axes`), each kept unless it raises σ by more than
-    `FINISH_RTOL` (relative). The σ comparisons of the search cannot place the minimum
-    closer than σ's rounding noise allows: its residuals cancel |ŷ|² against |y|², ~1e-13
-    of σ, which the flat minimum turns into ~1e-10 of the parameters, and the same data in
-    a differently compiled program (a batch, another chunk size) land elsewhere in that
-    ball. A step computed from the derivative takes rounding in only linearly: it ends at
-    the least-squares optimum to ~1e-12, the same in every program."""
+    `FINISH_RTOL` (relative). The σ comparisons of the search cannot place a flat minimum
+    closer than σ's rounding allows (~√ε of the parameters; see the module docstring), and
+    the same data in a differently compiled program (a batch, another chunk size) land
+    elsewhere in that ball. A step computed from the derivative takes rounding in only
+    linearly: it ends at the least-squares optimum to rounding, the same in every program
+    (measured: 2e-16 batch against single unit, 3e-15 from LM)."""
     sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
 
     def step(_, carry):
@@ -176,31 +192,33 @@ def search(y, reference, lo, hi, mask=None, *, rounds: int, sweeps: int, shrink:
     decrease of Σ r²). Along principal axes the correlated parameters no longer make the
     narrow valleys in which steps along single parameters zig-zag, so a few rounds reach the
     least-squares optimum even on poorly conditioned data, to the resolution of σ's
-    rounding; `finish` then takes the last ~1e-10 by Gauss–Newton steps along the same axes.
+    rounding; `finish` then takes the rest by Gauss–Newton steps along the same axes.
 
     Returns `(vector, converged, sweeps_done, sigma_evaluations)`; `converged` means the
     last round lowered σ by less than `rtol` (relative)."""
-    sig = lambda v: model.sigma(model.from_vector(v), y, reference, mask)
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
-    k, _, ev0 = faithful(y, reference, lo, hi, mask, sweeps=faithful_sweeps)
-    n = k.shape[-1]
+    k0, _, ev0 = faithful(y, reference, lo, hi, mask, sweeps=faithful_sweeps)
+    sig = _sigma_about(k0, y, reference, mask)  # of the offset d from k0
+    n = k0.shape[-1]
 
     def one_round(r, carry):
-        k, s_prev, s_last = carry
-        D, _ = principal_axes(k, y, reference, mask)
-        res = jnp.where(ok, model.residuals(model.from_vector(k), y, reference), 0.0)
+        d, s_prev, s_last = carry
+        D, _ = principal_axes(k0 + d, y, reference, mask)
+        res = jnp.where(ok, model.residuals(model.from_vector(k0 + d), y, reference), 0.0)
         w = jnp.full(n, jnp.linalg.norm(res) * shrink**r)
 
         def step(j, c):
-            k, w = c
-            k = _halve(sig, k, D[j], w[j])
-            return k, w.at[j].multiply(0.5)
+            d, w = c
+            d = _halve(sig, d, D[j], w[j])
+            return d, w.at[j].multiply(0.5)
 
-        k, _ = lax.fori_loop(0, sweeps, lambda _, c: lax.fori_loop(0, n, step, c), (k, w))
-        return k, s_last, sig(k)
+        d, _ = lax.fori_loop(0, sweeps, lambda _, c: lax.fori_loop(0, n, step, c), (d, w))
+        return d, s_last, sig(d)
 
-    s0 = sig(k)
-    k, s_prev, s_last = lax.fori_loop(0, rounds, one_round, (k, s0, s0))
+    d = jnp.zeros_like(k0)
+    s0 = sig(d)
+    d, s_prev, s_last = lax.fori_loop(0, rounds, one_round, (d, s0, s0))
+    k = k0 + d
     converged = ((s_prev - s_last) <= rtol * s_prev) & jnp.all(jnp.isfinite(k))
     k = finish(k, y, reference, mask, steps=FINISH_STEPS)
     return (k, converged, faithful_sweeps + rounds * sweeps,

@@ -54,16 +54,16 @@ def _single(y, ref, method, mode="default"):
 #: Agreement with `calibrate`, in normalised parameters. LM, GN, Dogleg, BFGS and the
 #: ellipsoid fit run on the compressed problem, whose ten residuals do not depend on how the
 #: rows are padded (measured: 2.7e-12 for LM, ≤ 4.4e-16 for the others); default Thin-Shell
-#: ends with Gauss–Newton steps (`thinshell.finish`), measured 1.3e-16. The *faithful*
-#: Thin-Shell mode is the paper's search as printed and has no such finish: its σ
-#: comparisons place a flat minimum only to σ's rounding noise (~1e-13 of σ: the residuals
-#: cancel |ŷ|² against |y|²), ~1e-10 of the parameters, and the batched and single-unit
-#: programs, compiled differently (XLA contracts a·b + c into FMAs where it fuses them, and
-#: sums in a shape-dependent order), land at different points of that ball: measured
-#: 1.7e-10 unpadded, 2.3e-10 padded over 20 units, 3e-3 from the optimum where it stalls.
-#: 1e-9 for it.
+#: ends with Gauss–Newton steps (`thinshell.finish`): ≤ 2.6e-16 over 260 units. The faithful
+#: mode (the search as printed, no finish) compares σ values only: even about a fixed point
+#: (`model.sigma_about`, rounding ε of σ) they place a flat minimum to ~√ε of the
+#: parameters, and the batched and single-unit programs round differently (XLA contracts
+#: a·b + c into FMAs where it fuses them, and sums in a shape-dependent order), so they land
+#: at different points of that ball: over 260 units (160 mag, 100 acc) a median 7e-12, all
+#: but one within 1e-10, that one at 1.3e-10 (with `model.sigma`, 20 units: median 6e-11,
+#: max 2.3e-10). These five are within it.
 TOL = {"lm": 1e-10, "gn": 1e-10, "dogleg": 1e-10, "ellipsoid": 1e-10, "bfgs": 1e-10, "thinshell": 1e-10,
-       "faithful": 1e-9}
+       "faithful": 1e-10}
 
 
 @pytest.fixture(scope="module")

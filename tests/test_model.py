@@ -186,6 +186,49 @@ def test_sigma_is_zero_on_exact_data():
     assert float(model.sigma(Params.identity(), y_m, 1000.0)) > 1e3  # uncorrected: far off
 
 
+def test_residuals_about_are_the_residuals_at_base_plus_delta():
+    """`residuals_about(base, delta)` is `residuals(base + delta)`, for offsets from tiny to
+    as large as the parameters themselves (checked against an 80-bit numpy evaluation)."""
+    rng = np.random.default_rng(12)
+    y_m = rng.normal(scale=300.0, size=(21, 3))
+    ref = 481.25
+    for scale in (1e-12, 1e-6, 1e-2, 0.3):
+        base, off = random_params(rng), random_params(rng)
+        delta = Params(scale * off.alpha_yx, scale * off.alpha_zx, scale * off.alpha_zy,
+                       scale * (off.sf - 1.0), scale * off.bias)
+        v = np.asarray(model.to_vector(base), np.longdouble) + np.asarray(model.to_vector(delta), np.longdouble)
+        T = np.array([[1, 0, 0], [v[0], 1, 0], [v[1], v[2], 1]], np.longdouble)
+        y_p = (T @ np.diag(v[3:6]) @ (y_m.astype(np.longdouble) - v[6:9]).T).T
+        want = np.sum(y_p * y_p, axis=1) - np.longdouble(ref) ** 2
+        got = np.asarray(model.residuals_about(base, delta, y_m, ref))
+        scale_sq = float(np.max(np.sum(y_p * y_p, axis=1)))
+        assert np.max(np.abs(got - want.astype(float))) <= 1e-14 * scale_sq, scale
+
+
+def test_sigma_about_changes_smoothly_where_sigma_jumps_by_rounding():
+    """Why the Thin-Shell search uses `sigma_about`: σ at points 1e-12..1e-9 apart (where a
+    flat minimum's σ changes by ≈ ε of itself) jumps by ≈ 1e-13 of σ in `sigma`, which
+    cancels |ŷ|² against |y|²; `sigma_about` moves by a few ε."""
+    from jaxcal import simulator
+
+    sim = simulator.simulate(preset="adis16405-random", sensor="mag", seed=0)
+    y, ref = jnp.asarray(sim.mag), 481.25
+    # Near the optimum, where σ is small against |y|² (≈ 0.2 %; within 1e-3 of the truth).
+    base = model.from_vector(model.to_vector(sim.truth["mag"]) * (1 + 1e-3 * np.linspace(-1, 1, 9)))
+    rng = np.random.default_rng(13)
+    direction = rng.normal(size=9) * np.r_[np.full(6, 1e-3), np.full(3, 0.5)]
+    steps = np.linspace(1e-12, 1e-9, 40)[:, None] * direction
+    about = jax.vmap(lambda d: model.sigma_about(base, model.from_vector(d), y, ref))(steps)
+    plain = jax.vmap(lambda d: model.sigma(model.from_vector(model.to_vector(base) + d), y, ref))(steps)
+    eps = np.finfo(float).eps
+    s = float(about[0])
+    expected = np.asarray(about)  # over 1e-9 its own change (the gradient at base) is linear
+    trend = np.polyval(np.polyfit(np.arange(40), expected, 1), np.arange(40))
+    assert np.max(np.abs(expected - trend)) <= 8 * eps * s
+    assert np.max(np.abs(np.asarray(plain) - trend)) >= 100 * eps * s  # the jumps it avoids
+    np.testing.assert_allclose(np.asarray(plain), expected, rtol=1e-12)
+
+
 # --- mask ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("as_float", [False, True])
