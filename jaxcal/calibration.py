@@ -36,7 +36,7 @@ _REASONS = {
 _THINSHELL_REASONS = {
     ("faithful", "converged"): "intervals closed (faithful search: not in general the least-squares optimum)",
     ("faithful", "max_steps"): "not converged: intervals still open after the sweeps",
-    ("default", "max_steps"): "not converged: sigma still falling in the last round; add rounds",
+    ("default", "max_steps"): "not converged: not at a least-squares optimum after the last round (sigma still falling, or the gradient test fails); add rounds",
 }
 
 

@@ -67,9 +67,9 @@ class Settings:
     atol: float = 1e-10
     max_steps: int = 256
     thinshell_mode: str = "default"
-    rounds: int = 8
-    sweeps: int = 30
-    shrink: float = 0.5
+    rounds: int = 30
+    sweeps: int = 8
+    shrink: float = 0.8
     faithful_sweeps: int = 60
 
     def __post_init__(self):
@@ -386,6 +386,9 @@ def solve(y, reference, mask=None, init=None, lo=None, hi=None, problem=None, *,
         else:
             v, ok, it, ev = thinshell.search(y, reference, lo, hi, mask, rounds=settings.rounds, sweeps=settings.sweeps,
                                              shrink=settings.shrink, faithful_sweeps=settings.faithful_sweeps)
+            # Held to the gradient test, as every solver here is: rounds whose widths ran
+            # out before the estimate arrived also stop lowering σ, and pass their own test.
+            ok = ok & (gradient_cosine(_normalise(v, reference), compress(y, reference, mask)) <= GTOL)
         status = jnp.where(ok, 0, jnp.where(jnp.all(jnp.isfinite(v)), STATUS.index("max_steps"), STATUS.index("nonfinite")))
         return Solved(v, status, jnp.asarray(it), jnp.asarray(ev))
     v0 = initial_vector(y, reference, mask, problem) if init is None else jnp.asarray(init, dtype=float)

@@ -41,7 +41,7 @@ minimum only to ~√ε of the parameters' scale, and where in that ball a run la
 how the program was compiled (one unit, a batch, a chunk size). Measured, batch against
 single unit, over 260 units (160 magnetometers, 100 accelerometers): in `faithful` mode a
 median 7e-12 of the parameters, all but one within 1e-10 and that one at 1.3e-10; in
-`default` mode, after the finish, at most 2.6e-16.
+`default` mode, after the finish, at most 2.2e-16.
 
 Everything is `lax` loops: jit-compiled, vmap-able over units, no Python loop over steps.
 """

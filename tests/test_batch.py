@@ -24,6 +24,8 @@ from jaxcal import batch, model, simulator
 from jaxcal.batch import FLAGS, QA, calibrate_batch, pad_units, read_batch
 from jaxcal.io import load_calibration, read_positions, write_csv
 
+from _problems import poorly_conditioned
+
 HEADER = ("unit,method,converged,reason,sigma_before,sigma_after,rmse_before,rmse_after,alpha_yx_deg,"
           "alpha_zx_deg,alpha_zy_deg,sf_x,sf_y,sf_z,b_x,b_y,b_z,n_positions,flags").split(",")
 
@@ -54,7 +56,7 @@ def _single(y, ref, method, mode="default"):
 #: Agreement with `calibrate`, in normalised parameters. LM, GN, Dogleg, BFGS and the
 #: ellipsoid fit run on the compressed problem, whose ten residuals do not depend on how the
 #: rows are padded (measured: 2.7e-12 for LM, ≤ 4.4e-16 for the others); default Thin-Shell
-#: ends with Gauss–Newton steps (`thinshell.finish`): ≤ 2.6e-16 over 260 units. The faithful
+#: ends with Gauss–Newton steps (`thinshell.finish`): ≤ 2.2e-16 over 260 units. The faithful
 #: mode (the search as printed, no finish) compares σ values only: even about a fixed point
 #: (`model.sigma_about`, rounding ε of σ) they place a flat minimum to ~√ε of the
 #: parameters, and the batched and single-unit programs round differently (XLA contracts
@@ -110,23 +112,14 @@ def test_batch_equals_calibrate_and_masked_rows_are_ignored(padded_units, method
         np.testing.assert_allclose(a["crb_sd"]["b_x"], b["crb_sd"]["b_x"], rtol=1e-6)
 
 
-def _cap(seed):
-    """Accelerometer readings on a ±40° cap of pitch and roll: the Jacobian's condition
-    number ≈ 400 (≈ 3 on the paper's protocol), Σ r² flat along its weak direction."""
-    rng = np.random.default_rng(seed)
-    C = simulator.rotation(rng.uniform(0, 360, 36), rng.uniform(-40, 40, 36), rng.uniform(-40, 40, 36))
-    return simulator.simulate(preset="adis16405-random", sensor="acc", rotations=C, seed=seed).acc
-
-
 @pytest.mark.parametrize("method", ["lm", "thinshell"])
 def test_batch_equals_calibrate_on_poorly_conditioned_units(method):
-    """Where Σ r² is flat, a last step whose gain is rounding noise was taken in one program
-    and refused in the other (LM measured 8e-9 apart, seeds 16, 22, 26 before
-    `LevenbergMarquardt` took the step at the floor), and Thin-Shell's comparisons wandered
-    1e-8 (before `thinshell.finish`). Seeds whose Thin-Shell converges (on half of such caps
-    it does not, and says so)."""
-    seeds = (16, 22, 26, 27) if method == "lm" else (14, 15, 19, 21)
-    ys = [_cap(s) for s in seeds]
+    """Where Σ r² is flat (±40° caps, condition number ≈ 400), a last step whose gain is
+    rounding noise was taken in one program and refused in the other (LM: 8e-9 apart on
+    these seeds before `LevenbergMarquardt` took the step at the floor), and Thin-Shell's
+    comparisons wandered 1e-8 (before `model.sigma_about` and `thinshell.finish`)."""
+    seeds = (16, 22, 26, 27)
+    ys = [poorly_conditioned(s).acc for s in seeds]
     r = calibrate_batch(np.stack(ys), 1000.0, method=method)
     singles = [_single(a, 1000.0, method) for a in ys]
     assert r.converged.all() and all(c.converged for c in singles)

@@ -18,22 +18,14 @@ from jaxcal import model, simulator
 from jaxcal.io import InputError, load_calibration
 from jaxcal.solvers import Settings
 
-
-def _poorly_conditioned(seed):
-    """Accelerometer readings on a cap (pitch and roll within ±40°): scale factors, biases
-    and angles strongly correlated (Jacobian condition number ≈ 400, against ≈ 3 for the
-    paper's protocol), but still determined."""
-    rng = np.random.default_rng(seed)
-    n = 36
-    C = simulator.rotation(rng.uniform(0, 360, n), rng.uniform(-40, 40, n), rng.uniform(-40, 40, n))
-    return simulator.simulate(preset="adis16405-random", sensor="acc", rotations=C, seed=seed)
+from _problems import poorly_conditioned
 
 
 PROBLEMS = {
     "table1-mag-21": lambda: simulator.simulate(preset="adis16405-table1", sensor="mag", protocol="paper", seed=11),
     "table1-acc-36": lambda: simulator.simulate(preset="adis16405-table1", sensor="acc", protocol="paper", seed=12),
     "random-unit-36": lambda: simulator.simulate(preset="adis16405-random", sensor="mag", protocol="random", positions=36, seed=13),
-    "poorly-conditioned-36": lambda: _poorly_conditioned(14),
+    "poorly-conditioned-36": lambda: poorly_conditioned(14),
 }
 
 
@@ -77,6 +69,33 @@ def _normalised(v, ref):
     v = np.array(v, dtype=float)
     v[6:] /= ref
     return v
+
+
+def test_default_thinshell_converges_on_poorly_conditioned_caps():
+    """±40° caps of accelerometer positions (Jacobian condition number ≈ 400): the default
+    rounds (30 of 8 sweeps, widths × 0.8) reach the least-squares optimum on each of seeds
+    14–23, and a converged unit is at LM's σ. (With 8 rounds of 30 sweeps, widths halving,
+    the same σ budget, 5 of those 10 were not converged, 4 of them 0.1–2.2 % above it.)"""
+    from jaxcal.batch import calibrate_batch
+
+    caps = np.stack([poorly_conditioned(s).acc for s in range(14, 24)])
+    ts = calibrate_batch(caps, 1000.0, method="thinshell")
+    lm = calibrate_batch(caps, 1000.0, method="lm")
+    assert ts.converged.all() and lm.converged.all()
+    assert np.abs(ts.sigma_after / lm.sigma_after - 1).max() < 1e-9
+
+
+def test_thinshell_is_not_called_converged_where_its_widths_ran_out():
+    """Rounds whose widths halve 32 times stop lowering σ 2.6e-3 above the optimum on this
+    cap, which passes the search's own test (the last round lowered σ by < 1e-9); the
+    gradient test, which every solver is held to, reports it."""
+    y = poorly_conditioned(16).acc
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = jaxcal.calibrate(y, 1000.0, method="thinshell", settings=Settings(rounds=32, sweeps=30, shrink=0.5))
+        lm = jaxcal.calibrate(y, 1000.0, method="lm")
+    assert res.sigma_after / lm.sigma_after - 1 > 1e-4  # really short of the optimum
+    assert not res.converged and "gradient test" in res.reason
 
 
 def test_thinshell_finish_keeps_a_step_that_lowers_sigma_and_refuses_one_that_raises_it():
@@ -216,7 +235,7 @@ def test_refuses_nan_positions_and_bad_reference():
 
 
 def test_weak_coverage_warns():
-    sim = _poorly_conditioned(14)  # a cap: gravity never points up in the body frame
+    sim = poorly_conditioned(14)  # a cap: gravity never points up in the body frame
     with pytest.warns(RuntimeWarning, match="weak coverage"):
         res = jaxcal.calibrate(sim.acc, 1000.0)
     assert not res.diagnostics["coverage_ok"]

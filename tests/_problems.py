@@ -1,0 +1,15 @@
+"""Simulated problems shared by the test modules."""
+
+import numpy as np
+
+from jaxcal import simulator
+
+
+def poorly_conditioned(seed):
+    """Accelerometer readings on a cap (pitch and roll within ±40°, 36 positions): scale
+    factors, biases and angles strongly correlated (Jacobian condition number ≈ 400, against
+    ≈ 3 for the paper's protocol), Σ r² flat along its weak direction, but still determined."""
+    rng = np.random.default_rng(seed)
+    n = 36
+    C = simulator.rotation(rng.uniform(0, 360, n), rng.uniform(-40, 40, n), rng.uniform(-40, 40, n))
+    return simulator.simulate(preset="adis16405-random", sensor="acc", rotations=C, seed=seed)
