@@ -30,10 +30,13 @@ raw position means (the ADIS16405's biases are small against 1 g and the Earth's
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import math
 import os
+import signal
+import threading
 import time
 
 import numpy as np
@@ -164,6 +167,28 @@ def check_record_args(out, count: int | None, duration: float | None) -> None:
     _check_out_dir(out)
 
 
+@contextlib.contextmanager
+def _ctrl_c_after():
+    """Hold a Ctrl-C (SIGINT) that arrives inside the block until it ends, then deliver it:
+    rows written and rows counted never disagree. (Only the main thread can set a
+    handler; elsewhere, or with SIGINT ignored, the block runs as it is.)"""
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) in (
+            signal.SIG_IGN, None):
+        yield
+        return
+    held = []
+    previous = signal.signal(signal.SIGINT, lambda *a: held.append(a))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if held:  # deliver it as the handler in place would have
+        if callable(previous):
+            previous(*held[0])  # Python's own raises KeyboardInterrupt
+        else:
+            raise KeyboardInterrupt
+
+
 @dataclasses.dataclass
 class RecordResult:
     rows: int
@@ -192,9 +217,11 @@ def record(bridge, out, *, count: int | None = None, duration: float | None = No
                 break
             batch = bridge.read(None if count is None else count - res.rows)
             burst = adis.decode_burst(batch.words, gyro_range=bridge.gyro_range)
-            f.write(format_rows(batch, burst))
-            f.flush()  # rows reach the OS as they arrive: a crash loses nothing written
-            res.rows += len(batch)
+            text = format_rows(batch, burst)
+            with _ctrl_c_after():  # a Ctrl-C between the write and the count: after both
+                f.write(text)
+                f.flush()  # rows reach the OS as they arrive: a crash loses nothing written
+                res.rows += len(batch)
             now = time.monotonic()
             res.seconds = now - t0
             if now - last_sync >= 1.0:  # and the disk, once a second
@@ -406,11 +433,12 @@ def capture(bridge, out, *, protocol, samples: int = 100, resume: bool = False, 
                                          f"continue with --resume") from None
                     say(f"{e}; try again")
             row = _position_row(k, *window)
-            f.write(_format_position(row))
-            _fsync(f)
+            with _ctrl_c_after():  # written and counted, or neither
+                f.write(_format_position(row))
+                _fsync(f)
+                res.done += 1
+                res.new += 1
             first = False
-            res.done += 1
-            res.new += 1
             for s in ("acc", "mag"):
                 vectors[s].append([row[f"{s}_{a}"] for a in "xyz"])
             res.coverage = {s: coverage(vectors[s]) for s in sensors}

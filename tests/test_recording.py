@@ -105,6 +105,36 @@ def test_rows_flushed_as_they_arrive(tmp_path):
     assert seen == [3, 6, 9] and res.rows == 12 and res.stopped_by == "count"
 
 
+def test_ctrl_c_between_writing_rows_and_counting_them_counts_them(tmp_path):
+    """A Ctrl-C that lands after a batch is written but before it is counted (it did, now
+    and then, in the test above: 266 rows in the file, "recorded 264 samples") is held
+    until the count is made, so the summary names every row in the file."""
+    from jaxcal.recording import RecordResult, record
+
+    class Interrupting(Batch):
+        def __len__(self):  # called to count the batch, after it was written
+            os.kill(os.getpid(), signal.SIGINT)
+            return super().__len__()
+
+    class Once:
+        name, gyro_range = "once", 300
+
+        def read(self, max_samples=None):
+            return Interrupting(np.arange(3.0), np.arange(3), session().words()[:3], np.zeros(3, dtype=np.int64))
+
+    out = tmp_path / "rec.csv"
+    res = RecordResult(0, 0.0, "")
+    # Python's own Ctrl-C handler, whatever this runner inherited (see the test above).
+    inherited = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            record(Once(), out, result=res)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+    finally:
+        signal.signal(signal.SIGINT, inherited)
+    assert res.rows == 3 == len(read_record(out)["t"])
+
+
 def test_format_rows_round_trips_the_codes():
     w = session().words()[:50]
     b = adis.decode_burst(w)
