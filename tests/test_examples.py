@@ -46,3 +46,18 @@ def test_calibrate_file_writes_a_loadable_calibration(tmp_path):
     assert proc.returncode == 0, proc.stderr
     rec = jaxcal.load_calibration(tmp_path / "m.json")
     assert rec["sensor"] == "mag" and rec["units"] == "mG" and rec["n_positions"] == 21 and rec["converged"]
+
+
+def test_batch_units_input_file_gives_jaxcal_batch_the_same_results(tmp_path, run_cli):
+    """`--input-out` writes the run as the one-CSV-with-a-unit-column input of `jaxcal batch`
+    (the README's batch example); the CLI on it gives the example's own results."""
+    proc = subprocess.run([sys.executable, str(EXAMPLES / "batch_units.py"), "--units", "12", "--input-out", "line.csv",
+                           "--out", "example.csv"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    code, _, stderr = run_cli("batch", tmp_path / "line.csv", "--sensor", "mag", "--reference", "481.25",
+                              "--max-rmse", "0.5", "--out", tmp_path / "cli.csv")
+    assert code == 1, stderr  # three units spoilt on purpose
+    with open(tmp_path / "example.csv") as a, open(tmp_path / "cli.csv") as b:
+        ours, theirs = a.read().splitlines(), b.read().splitlines()
+    assert len(ours) == 13 and [r.split(",")[0] for r in ours[1:]] == [f"SN{1000 + i}" for i in range(12)]
+    assert ours == theirs
