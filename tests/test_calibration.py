@@ -41,7 +41,7 @@ def problem(request):
     f = lambda v: np.asarray(model.residuals(model.from_vector(v), y, ref))
     ls = least_squares(f, np.asarray(truth), method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=10000)
     sigma_ref = float(model.sigma(model.from_vector(ls.x), y, ref))
-    return dict(name=request.param, y=y, ref=ref, truth=np.asarray(truth), pos_sd=pos_sd, sigma_ref=sigma_ref, x_ref=ls.x)
+    return dict(name=request.param, y=y, ref=ref, truth=np.asarray(truth), pos_sd=pos_sd, sigma_ref=sigma_ref)
 
 
 def _fit(problem, method, mode="default"):
