@@ -369,7 +369,7 @@ def solve(y, reference, mask=None, init=None, lo=None, hi=None, problem=None, *,
     y = jnp.asarray(y, dtype=float)
     reference = jnp.asarray(reference, dtype=float)
     mask = _mask_or_ones(y, mask)
-    if problem is None and method != "thinshell":
+    if problem is None:  # (unused by faithful Thin-Shell: jit drops it there)
         problem = compress(y, reference, mask)
     if method == "ellipsoid":
         v = ellipsoid_fit(problem)
@@ -388,7 +388,7 @@ def solve(y, reference, mask=None, init=None, lo=None, hi=None, problem=None, *,
                                              shrink=settings.shrink, faithful_sweeps=settings.faithful_sweeps)
             # Held to the gradient test, as every solver here is: rounds whose widths ran
             # out before the estimate arrived also stop lowering σ, and pass their own test.
-            ok = ok & (gradient_cosine(_normalise(v, reference), compress(y, reference, mask)) <= GTOL)
+            ok = ok & (gradient_cosine(_normalise(v, reference), problem) <= GTOL)
         status = jnp.where(ok, 0, jnp.where(jnp.all(jnp.isfinite(v)), STATUS.index("max_steps"), STATUS.index("nonfinite")))
         return Solved(v, status, jnp.asarray(it), jnp.asarray(ev))
     v0 = initial_vector(y, reference, mask, problem) if init is None else jnp.asarray(init, dtype=float)
