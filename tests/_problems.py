@@ -1,4 +1,4 @@
-"""Simulated problems shared by the test modules."""
+"""Simulated problems, and the parameter scale to compare them on, shared by the test modules."""
 
 import numpy as np
 
@@ -13,3 +13,11 @@ def poorly_conditioned(seed):
     n = 36
     C = simulator.rotation(rng.uniform(0, 360, n), rng.uniform(-40, 40, n), rng.uniform(-40, 40, n))
     return simulator.simulate(preset="adis16405-random", sensor="acc", rotations=C, seed=seed)
+
+
+def normalised(v, reference):
+    """Nine-parameter vectors (any leading axes) on the solvers' own scale: angles (rad),
+    scale factors, bias / |y| (`reference` a number or one per unit)."""
+    v = np.array(v, dtype=float)
+    v[..., 6:] /= np.asarray(reference, dtype=float)[..., None]
+    return v

@@ -24,7 +24,7 @@ from jaxcal import batch, model, simulator
 from jaxcal.batch import FLAGS, QA, calibrate_batch, pad_units, read_batch
 from jaxcal.io import load_calibration, read_positions, write_csv
 
-from _problems import poorly_conditioned
+from _problems import normalised, poorly_conditioned
 
 HEADER = ("unit,method,converged,reason,sigma_before,sigma_after,rmse_before,rmse_after,alpha_yx_deg,"
           "alpha_zx_deg,alpha_zy_deg,sf_x,sf_y,sf_z,b_x,b_y,b_z,n_positions,flags").split(",")
@@ -36,13 +36,6 @@ def _acc(seed, **kw):
 
 def _mag(seed):
     return simulator.simulate(preset="adis16405-random", sensor="mag", seed=seed).mag  # 21 positions
-
-
-def _normalised(v, reference):
-    """The solvers' own scale: angles (rad), scale factors, bias / |y|."""
-    v = np.array(v, dtype=float)
-    v[..., 6:] /= np.asarray(reference, dtype=float)[..., None]
-    return v
 
 
 def _single(y, ref, method, mode="default"):
@@ -93,7 +86,7 @@ def test_batch_equals_calibrate_and_masked_rows_are_ignored(padded_units, method
     r = calibrate_batch(y, ref, mask=mask, method=m, thinshell_mode=mode)
     singles = [_single(a, ref, m, mode) for a in ys]
     v = np.array([model.to_vector(c.params) for c in singles])
-    diff = np.abs(_normalised(r.vector, ref) - _normalised(v, ref))
+    diff = np.abs(normalised(r.vector, ref) - normalised(v, ref))
     assert diff.max() <= TOL[method], diff.max(axis=1)
     for k in ("sigma_before", "sigma_after", "rmse_before", "rmse_after"):
         np.testing.assert_allclose(getattr(r, k), [getattr(c, k) for c in singles], rtol=1e-10, err_msg=k)
@@ -124,7 +117,7 @@ def test_batch_equals_calibrate_on_poorly_conditioned_units(method):
     singles = [_single(a, 1000.0, method) for a in ys]
     assert r.converged.all() and all(c.converged for c in singles)
     v = np.array([model.to_vector(c.params) for c in singles])
-    diff = np.abs(_normalised(r.vector, 1000.0) - _normalised(v, 1000.0))
+    diff = np.abs(normalised(r.vector, 1000.0) - normalised(v, 1000.0))
     assert diff.max() <= 1e-10, diff.max(axis=1)
 
 
@@ -164,7 +157,7 @@ def test_poisoned_units_are_flagged_and_the_others_are_untouched(poisoned):
     np.testing.assert_array_equal(r.vector[[0, 2, 5]], clean.vector)  # bit for bit
     # ... and they are what calibrate gives for them (unpadded units: LM to 1e-10).
     single = np.array([model.to_vector(_single(a, 1000.0, "lm").params) for a in good])
-    assert np.abs(_normalised(clean.vector - single, 1000.0)).max() <= 1e-10
+    assert np.abs(normalised(clean.vector - single, 1000.0)).max() <= 1e-10
     np.testing.assert_array_equal(r.sigma_after[[0, 2, 5]], clean.sigma_after)
     bad = [1, 3, 4, 6, 7]
     assert np.isnan(r.vector[bad]).all() and np.isnan(r.sigma_after[bad]).all()
@@ -184,7 +177,7 @@ def test_drop_invalid_skips_bad_rows_instead(poisoned):
     r = calibrate_batch([units[0], units[1], units[4]], 1000.0, drop_invalid=True)
     assert list(r.flags) == [0, 0, 0] and list(r.n_positions) == [36, 35, 35]
     deleted = calibrate_batch([units[0], np.delete(units[1], 7, axis=0), np.delete(units[4], 3, axis=0)], 1000.0)
-    assert np.abs(_normalised(r.vector - deleted.vector, 1000.0)).max() <= 1e-10
+    assert np.abs(normalised(r.vector - deleted.vector, 1000.0)).max() <= 1e-10
 
 
 def test_bad_reference_and_empty_unit():

@@ -18,7 +18,7 @@ from jaxcal import model, simulator
 from jaxcal.io import InputError, load_calibration
 from jaxcal.solvers import Settings
 
-from _problems import poorly_conditioned
+from _problems import normalised, poorly_conditioned
 
 
 PROBLEMS = {
@@ -64,13 +64,6 @@ def test_reaches_least_squares_optimum_and_truth(problem, method):
     assert np.all(np.abs(z) < 4), dict(zip(model.PARAM_KEYS, np.round(z, 2)))
 
 
-def _normalised(v, ref):
-    """Angles (rad), scale factors, bias / |y|: the scale of the solvers' tolerances."""
-    v = np.array(v, dtype=float)
-    v[6:] /= ref
-    return v
-
-
 def test_default_thinshell_converges_on_poorly_conditioned_caps():
     """±40° caps of accelerometer positions (Jacobian condition number ≈ 400): the default
     rounds (30 of 8 sweeps, widths × 0.8) reach the least-squares optimum on each of seeds
@@ -110,7 +103,7 @@ def test_thinshell_finish_keeps_a_step_that_lowers_sigma_and_refuses_one_that_ra
     finish = lambda k: np.asarray(thinshell.finish(jnp.asarray(k), y, ref, steps=2))
     # Near the optimum: the steps are taken and end on it.
     near = best * (1 + 1e-6 * np.arange(1, 10))
-    assert np.abs(_normalised(finish(near), ref) - _normalised(best, ref)).max() <= 1e-10
+    assert np.abs(normalised(finish(near), ref) - normalised(best, ref)).max() <= 1e-10
     # Far from it (biases 100s of mg out, scale factors 40 % off) a Gauss–Newton step
     # overshoots (σ would rise by 18 %): the finish stays where it was.
     far = best.copy()
