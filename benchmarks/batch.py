@@ -49,8 +49,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcal
-from jaxcal import model, simulator, solvers
-from jaxcal.batch import CHUNK_PER_DEVICE, calibrate_batch, cpu_compiler_options
+from jaxcal.core import model, solvers
+from jaxcal.sim import simulator
+from jaxcal.apps.batch import CHUNK_PER_DEVICE, calibrate_batch, cpu_compiler_options
 
 REF = simulator.GRAVITY_MG
 POSITION_SD = simulator.DATASHEET["acc"]["noise_sd"] / 10.0  # mean of 100 samples
@@ -180,7 +181,7 @@ import resource, sys, threading, time
 sys.path.insert(0, {here!r})
 import numpy as np
 from batch import Repeated, simulate_units, REF
-from jaxcal.batch import calibrate_batch
+from jaxcal.apps.batch import calibrate_batch
 
 def rss_mib():
     with open("/proc/self/statm") as f:

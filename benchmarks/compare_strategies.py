@@ -5,7 +5,7 @@
 For each problem (Table-I preset and random units; MAG 21 and ACC 36 paper positions) and
 each method: parameter RMSE as a ratio to the Cramér–Rao sd, σ after as a ratio to the best
 method, iterations, failures and warm time per unit, beside scipy.optimize.least_squares
-(MINPACK LM) on the same residuals (jitted residuals and Jacobian from jaxcal.model), from
+(MINPACK LM) on the same residuals (jitted residuals and Jacobian from jaxcal.core.model), from
 the same start, timed in the same run. Goal: RMSE/CRB of `lm` <= 1.10 over >= 500 units.
 """
 
@@ -19,8 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
-from jaxcal import model, solvers
-from jaxcal.compare import PROBLEMS, STRATEGIES, compare, format_table
+from jaxcal.core import model, solvers
+from jaxcal.apps.compare import PROBLEMS, STRATEGIES, compare, format_table
 
 
 def scipy_baseline(problem):

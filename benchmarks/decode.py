@@ -1,4 +1,4 @@
-"""Decode throughput of ADIS16405 bursts: the vectorised decoder (`jaxcal.adis16405`)
+"""Decode throughput of ADIS16405 bursts: the vectorised decoder (`jaxcal.device.adis16405`)
 against a per-frame `struct` loop, measured in the same run, plus the stream-frame parser.
 
     python benchmarks/decode.py [--frames 200000]
@@ -15,8 +15,8 @@ import time
 
 import numpy as np
 
-from jaxcal import adis16405 as adis
-from jaxcal.bridges import FrameParser, pack_frame
+from jaxcal.device import adis16405 as adis
+from jaxcal.device.bridges import FrameParser, pack_frame
 
 _BURST = struct.Struct(">12H")
 _GYRO = adis.GYRO_DPS_PER_LSB[300]

@@ -34,15 +34,15 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcal  # noqa: E402
-from jaxcal import model  # noqa: E402
-from jaxcal.posterior import (  # noqa: E402
+from jaxcal.core import model  # noqa: E402
+from jaxcal.apps.posterior import (  # noqa: E402
     Prior, _batch_fit, laplace, laplace_batch, log_posterior_batch,
 )
-from jaxcal.simulator import simulate  # noqa: E402
+from jaxcal.sim.simulator import simulate  # noqa: E402
 
 
 def numpy_log_posterior(x, y, reference, lower, upper, noise_log_mean, noise_log_sd):
-    """The same log-posterior as `jaxcal.posterior.log_posterior` (flat prior, noise sd a
+    """The same log-posterior as `jaxcal.apps.posterior.log_posterior` (flat prior, noise sd a
     parameter), transcribed to numpy for (n, 10) walkers: the SEM y_p = T·SF·(y − b), residual
     |y_p|² − |y|², sd noise_sd · 2|Mᵀ y_p|."""
     ayx, azx, azy = x[:, 0:1], x[:, 1:2], x[:, 2:3]
@@ -88,7 +88,7 @@ def bench_mcmc(walkers, steps, seed=0):
     prior = Prior.flat(ref)
     yj, rj = jnp.asarray(y), jnp.asarray(ref)
 
-    def jax_lp(x):  # what jaxcal.posterior's sampler calls
+    def jax_lp(x):  # what jaxcal.apps.posterior's sampler calls
         return np.asarray(log_posterior_batch(x, yj, rj, prior, None))
 
     lower, upper = np.asarray(prior.lower), np.asarray(prior.upper)

@@ -32,7 +32,7 @@ def main():
     args = p.parse_args()
     n = int(round(args.seconds * RATE))
     env = {**os.environ, "JAXCAL_CACHE_DIR": "off"}
-    emu = subprocess.Popen([sys.executable, "-m", "jaxcal.emulator", "--bridge", "stream", "--rate", str(RATE),
+    emu = subprocess.Popen([sys.executable, "-m", "jaxcal.sim.emulator", "--bridge", "stream", "--rate", str(RATE),
                             "--loop", "--hold", "400", "--move", "100"],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
     path = emu.stdout.readline().strip()

@@ -59,9 +59,9 @@ META = "adis16405_session.json"
 def make(base_seed: int = None) -> dict[str, str]:
     """The text of every bundled file, by name."""
     base_seed = BASE_SEED if base_seed is None else base_seed
-    from jaxcal import model
-    from jaxcal.io import write_csv
-    from jaxcal.simulator import Field, simulate
+    from jaxcal.core import model
+    from jaxcal.files.io import write_csv
+    from jaxcal.sim.simulator import Field, simulate
 
     field = Field()  # 481.25 mG (the paper's IGRF-11 value), inclination 66°, declination 3° E
     files, sessions = {}, {}
@@ -96,7 +96,7 @@ def demo_numbers(files: dict[str, str]) -> list[float]:
     RMSE before/after, then the heading RMSE without and with calibration at each tilt."""
     import tempfile
 
-    from jaxcal import demo
+    from jaxcal.sim import demo
 
     with tempfile.TemporaryDirectory() as d:
         for n, text in files.items():
@@ -110,7 +110,7 @@ def demo_numbers(files: dict[str, str]) -> list[float]:
 
 def scan(n: int) -> int:
     """Print the demo numbers for base seeds 1..n, their mean and sd, and the typical base."""
-    from jaxcal.demo import PAPER_RMSE, PAPER_TABLE2
+    from jaxcal.sim.demo import PAPER_RMSE, PAPER_TABLE2
 
     names = ["MAG bef", "MAG aft", "ACC bef", "ACC aft"] + [f"w/o {p}/{r}" for p, r in PAPER_TABLE2] \
         + [f"with {p}/{r}" for p, r in PAPER_TABLE2]

@@ -16,9 +16,10 @@ import time
 
 import numpy as np
 
-from jaxcal import model, simulator
-from jaxcal.batch import QA, calibrate_batch
-from jaxcal.io import write_csv
+from jaxcal.core import model
+from jaxcal.sim import simulator
+from jaxcal.apps.batch import QA, calibrate_batch
+from jaxcal.files.io import write_csv
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--units", type=int, default=200)

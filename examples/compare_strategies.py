@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 
 import jaxcal
-from jaxcal.demo import data_file
+from jaxcal.sim.demo import data_file
 
 ap = argparse.ArgumentParser()
 ap.add_argument("file", nargs="?", default=str(data_file("adis16405_acc.csv")))
@@ -36,14 +36,14 @@ for method, mode in strategies:
     results[name] = (cal, time.perf_counter() - t0)
 
 best = min(results.values(), key=lambda r: r[0].sigma_after)[0]
-v_best = np.asarray(jaxcal.model.to_vector(best.params))
-sd = np.array([best.crb_sd[k] or np.nan for k in jaxcal.model.PARAM_KEYS])
+v_best = np.asarray(jaxcal.core.model.to_vector(best.params))
+sd = np.array([best.crb_sd[k] or np.nan for k in jaxcal.core.model.PARAM_KEYS])
 sd[:3] = np.radians(sd[:3])  # crb_sd angles are in degrees, the vector's in radians
 
 print(f"{args.file}: {len(xyz)} positions, reference {args.reference:g}")
 print(f"{'method':<22}{'converged':>10}{'iters':>7}{'sigma after':>13}{'RMSE after':>12}"
       f"{'max |dp|/CRB':>14}{'s (incl. compile)':>19}")
 for name, (cal, seconds) in results.items():
-    dev = np.nanmax(np.abs(np.asarray(jaxcal.model.to_vector(cal.params)) - v_best) / sd)
+    dev = np.nanmax(np.abs(np.asarray(jaxcal.core.model.to_vector(cal.params)) - v_best) / sd)
     print(f"{name:<22}{str(cal.converged):>10}{cal.iterations:>7}{cal.sigma_after:>13.5g}"
           f"{cal.rmse_after:>12.4f}{dev:>14.3g}{seconds:>19.2f}")

@@ -3,7 +3,7 @@
     python examples/record_from_serial.py                         # against the built-in emulator
     python examples/record_from_serial.py --port /dev/ttyUSB0 --bridge usb-iss --count 20000
 
-Without --port the script starts `jaxcal.emulator` on a pseudo-terminal: an ADIS16405 behind
+Without --port the script starts `jaxcal.sim.emulator` on a pseudo-terminal: an ADIS16405 behind
 the `stream` bridge, turned through the paper's magnetometer protocol (simulated from Table I,
 data-sheet noise), so the whole pipeline runs without hardware. On the command line the same steps
 are `jaxcal record`, `jaxcal segment` and `jaxcal calibrate`.
@@ -12,8 +12,8 @@ are `jaxcal record`, `jaxcal segment` and `jaxcal calibrate`.
 import argparse
 
 import jaxcal
-from jaxcal.bridges import make_bridge
-from jaxcal.recording import record, segment, write_positions
+from jaxcal.device.bridges import make_bridge
+from jaxcal.device.recording import record, segment, write_positions
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--port", help="serial device or pyserial URL (default: start the emulator)")
@@ -24,7 +24,7 @@ args = ap.parse_args()
 
 emulator = None
 if args.port is None:
-    from jaxcal.emulator import Emulator, make_session
+    from jaxcal.sim.emulator import Emulator, make_session
 
     session = make_session(protocol="paper-mag", hold=150, move=40, seed=1)  # still 150 samples per position
     emulator = Emulator(args.bridge, session, rate=None).start()  # rate=None: as fast as we read
@@ -47,7 +47,7 @@ print(f"{len(seg.rows)} static positions found ({len(seg.rejected)} still interv
 positions = jaxcal.read_positions("positions.csv", "mag")
 cal = jaxcal.calibrate(positions.xyz, args.reference, method="thinshell")
 print(f"MAG: norm RMSE {cal.rmse_before:.2f} -> {cal.rmse_after:.2f} mG ({cal.reason})")
-for key, value in jaxcal.model.to_dict(cal.params).items():
+for key, value in jaxcal.core.model.to_dict(cal.params).items():
     print(f"  {key:<13} {value:>10.4f}")
-jaxcal.io.save_json("mag_calibration.json", cal.to_json(sensor="mag", units="mG"))
+jaxcal.files.io.save_json("mag_calibration.json", cal.to_json(sensor="mag", units="mG"))
 print("wrote recording.csv, positions.csv, mag_calibration.json")

@@ -40,7 +40,7 @@ def enable_compilation_cache() -> str | None:
 
 def use_cpu_cores(n: int | None = None) -> int:
     """Give JAX one CPU device per core (`n`, default all cores), so that the batch engine
-    runs a chunk on every core (`jaxcal batch` does this; see `jaxcal.batch`). Works only
+    runs a chunk on every core (`jaxcal batch` does this; see `jaxcal.apps.batch`). Works only
     before JAX's first computation, and leaves an explicit choice alone (`XLA_FLAGS`
     with `--xla_force_host_platform_device_count`, or `JAX_NUM_CPU_DEVICES`). Returns the
     number of CPU devices JAX will have."""

@@ -14,7 +14,7 @@ import os
 import re
 import sys
 
-from .io import InputError
+from .errors import InputError
 
 COMMANDS = ("simulate", "calibrate", "compare", "heading", "posterior", "batch",
             "record", "capture", "segment", "demo")

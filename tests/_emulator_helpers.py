@@ -8,9 +8,9 @@ import functools
 
 import numpy as np
 
-from jaxcal import adis16405 as adis
-from jaxcal.emulator import make_session
-from jaxcal.recording import RECORD_COLUMNS
+from jaxcal.device import adis16405 as adis
+from jaxcal.sim.emulator import make_session
+from jaxcal.device.recording import RECORD_COLUMNS
 
 
 @functools.lru_cache(maxsize=None)

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from jaxcal import simulator
+from jaxcal.sim import simulator
 
 
 def poorly_conditioned(seed):

@@ -5,7 +5,7 @@ Fixtures:
 
 - `write_text(name, text)`: write `text` to `tmp_path / name`, return the path.
 - `write_columns(name, columns)`: write a dict of equal-length columns as a CSV (with
-  `jaxcal.io.write_csv`), return the path.
+  `jaxcal.files.io.write_csv`), return the path.
 - `run_cli(*args)`: run `jaxcal.cli.main` in-process; returns `(code, stdout, stderr)`.
 - `run_console(*args)`: run the installed `jaxcal` console script in a subprocess; returns
   the `subprocess.CompletedProcess` (text mode).
@@ -41,7 +41,7 @@ def write_text(tmp_path):
 
 @pytest.fixture
 def write_columns(tmp_path):
-    from jaxcal.io import write_csv
+    from jaxcal.files.io import write_csv
 
     def write(name: str, columns: dict):
         path = tmp_path / name

@@ -4,7 +4,7 @@ its flags, stripped 14-bit codes, DIAG_STAT, SENS_AVG and SMPL_PRD."""
 import numpy as np
 import pytest
 
-from jaxcal import adis16405 as adis
+from jaxcal.device import adis16405 as adis
 
 ND, EA = adis.ND_BIT, adis.EA_BIT
 

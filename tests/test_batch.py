@@ -20,9 +20,11 @@ import numpy as np
 import pytest
 
 import jaxcal
-from jaxcal import batch, model, simulator
-from jaxcal.batch import FLAGS, QA, calibrate_batch, pad_units, read_batch
-from jaxcal.io import load_calibration, read_positions, write_csv
+from jaxcal.apps import batch
+from jaxcal.core import model
+from jaxcal.sim import simulator
+from jaxcal.apps.batch import FLAGS, QA, calibrate_batch, pad_units, read_batch
+from jaxcal.files.io import load_calibration, read_positions, write_csv
 
 from _problems import normalised, poorly_conditioned
 
@@ -355,8 +357,8 @@ def test_dask_path_equals_local_run(poisoned):
 SHARDING_SCRIPT = textwrap.dedent("""
     import json, sys
     import numpy as np, jax
-    from jaxcal import simulator
-    from jaxcal.batch import calibrate_batch, pad_units
+    from jaxcal.sim import simulator
+    from jaxcal.apps.batch import calibrate_batch, pad_units
     ys = [simulator.simulate(preset="adis16405-random", sensor="acc", seed=s).acc for s in range(7)]
     ys[3] = ys[3][:5]  # a refused unit among them
     y, mask = pad_units(ys)
@@ -413,7 +415,7 @@ def test_lapack_methods_list_matches_the_compiled_programs():
     deadlock there): it must name exactly the methods whose chunk program calls LAPACK."""
     import re
 
-    from jaxcal.solvers import METHODS, Settings
+    from jaxcal.core.solvers import METHODS, Settings
 
     bm = batch
 

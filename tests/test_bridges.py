@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 from _emulator_helpers import assert_matches_sent, read_record, session
 
-from jaxcal import adis16405 as adis
-from jaxcal.bridges import (SYNC, BridgeError, FrameParser, PortVanished, Stats, StreamBridge, crc16, open_port,
+from jaxcal.device import adis16405 as adis
+from jaxcal.device.bridges import (SYNC, BridgeError, FrameParser, PortVanished, Stats, StreamBridge, crc16, open_port,
                             pack_frame, parse_ascii_line)
-from jaxcal.emulator import Emulator, SpiDevice
+from jaxcal.sim.emulator import Emulator, SpiDevice
 
 
 def frames(n, start=0, t_step=1221):
@@ -353,7 +353,7 @@ def test_ascii_bridge_survives_binary_noise_without_line_ends():
     import os
     import tty
 
-    from jaxcal.bridges import AsciiBridge
+    from jaxcal.device.bridges import AsciiBridge
 
     master, slave = os.openpty()
     tty.setraw(slave)
@@ -374,7 +374,7 @@ def test_emulator_command_line(run_cli, tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.Popen([sys.executable, "-m", "jaxcal.emulator", "--bridge", "usb-iss", "--protocol", "9",
+    proc = subprocess.Popen([sys.executable, "-m", "jaxcal.sim.emulator", "--bridge", "usb-iss", "--protocol", "9",
                              "--hold", "20", "--move", "5", "--product-id", "0x4105", "--fault", "ea@3=0x0010"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "JAXCAL_CACHE_DIR": "off"})

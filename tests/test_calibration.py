@@ -14,9 +14,11 @@ import pytest
 from scipy.optimize import least_squares
 
 import jaxcal
-from jaxcal import model, simulator
-from jaxcal.io import InputError, load_calibration
-from jaxcal.solvers import Settings
+from jaxcal.core import model
+from jaxcal.sim import simulator
+from jaxcal.errors import InputError
+from jaxcal.files.io import load_calibration
+from jaxcal.core.solvers import Settings
 
 from _problems import normalised, poorly_conditioned
 
@@ -69,7 +71,7 @@ def test_default_thinshell_converges_on_poorly_conditioned_caps():
     rounds (30 of 8 sweeps, widths × 0.8) reach the least-squares optimum on each of seeds
     14–23, and a converged unit is at LM's σ. (With 8 rounds of 30 sweeps, widths halving,
     the same σ budget, 5 of those 10 were not converged, 4 of them 0.1–2.2 % above it.)"""
-    from jaxcal.batch import calibrate_batch
+    from jaxcal.apps.batch import calibrate_batch
 
     caps = np.stack([poorly_conditioned(s).acc for s in range(14, 24)])
     ts = calibrate_batch(caps, 1000.0, method="thinshell")
@@ -94,7 +96,7 @@ def test_thinshell_is_not_called_converged_where_its_widths_ran_out():
 def test_thinshell_finish_keeps_a_step_that_lowers_sigma_and_refuses_one_that_raises_it():
     """`thinshell.finish`, the end of the default mode: Gauss–Newton steps along the
     principal axes, each kept only if σ does not rise (beyond `FINISH_RTOL`)."""
-    from jaxcal import thinshell
+    from jaxcal.core import thinshell
 
     sim = simulator.simulate(preset="adis16405-random", sensor="acc", seed=1)
     y, ref = jnp.asarray(sim.acc), 1000.0

@@ -8,7 +8,11 @@ import json
 import numpy as np
 import pytest
 
-from jaxcal import cli, heading, io, model, simulator
+from jaxcal import cli
+from jaxcal.apps import heading
+from jaxcal.files import io
+from jaxcal.core import model
+from jaxcal.sim import simulator
 
 NO_NOISE = {"acc": 0.0, "mag": 0.0}
 

@@ -9,8 +9,8 @@ import sys
 import numpy as np
 import pytest
 
-from jaxcal import demo
-from jaxcal.io import InputError
+from jaxcal.sim import demo
+from jaxcal.errors import InputError
 
 REPO = pathlib.Path(__file__).resolve().parent.parent
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -81,7 +81,7 @@ def test_results_resemble_the_paper(result):
 
 
 def test_thinshell_and_lm_reach_the_same_fit(result):
-    from jaxcal import model
+    from jaxcal.core import model
 
     for s in ("mag", "acc"):
         c = getattr(result, s).calibrations

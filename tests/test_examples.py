@@ -16,9 +16,9 @@ EXAMPLES = pathlib.Path(__file__).resolve().parent.parent / "examples"
 EXPECTED = {
     "calibrate_file.py": "jaxcal.calibrate",
     "compare_strategies.py": "jaxcal.calibrate (every method)",
-    "posterior_corner.py": "jaxcal.posterior (jaxcal posterior)",
-    "batch_units.py": "jaxcal.batch (jaxcal batch)",
-    "record_from_serial.py": "jaxcal.recording and jaxcal.emulator (jaxcal record)",
+    "posterior_corner.py": "jaxcal.apps.posterior (jaxcal posterior)",
+    "batch_units.py": "jaxcal.apps.batch (jaxcal batch)",
+    "record_from_serial.py": "jaxcal.device.recording and jaxcal.sim.emulator (jaxcal record)",
 }
 
 

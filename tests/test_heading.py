@@ -1,4 +1,4 @@
-"""Tilt and tilt-compensated heading (`jaxcal.heading`) against the simulator's truth."""
+"""Tilt and tilt-compensated heading (`jaxcal.apps.heading`) against the simulator's truth."""
 
 import math
 import warnings
@@ -6,7 +6,9 @@ import warnings
 import numpy as np
 import pytest
 
-from jaxcal import heading, model, simulator
+from jaxcal.apps import heading
+from jaxcal.core import model
+from jaxcal.sim import simulator
 
 N_ATTITUDES = 1500
 

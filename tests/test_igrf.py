@@ -1,4 +1,4 @@
-"""The IGRF reference field (jaxcal.igrf, `--reference igrf`) (issue 7)."""
+"""The IGRF reference field (jaxcal.apps.igrf, `--reference igrf`) (issue 7)."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import sys
 
 import pytest
 
-from jaxcal import igrf
-from jaxcal.demo import data_file
-from jaxcal.io import InputError
+from jaxcal.apps import igrf
+from jaxcal.sim.demo import data_file
+from jaxcal.errors import InputError
 
 needs_ppigrf = pytest.mark.skipif(importlib.util.find_spec("ppigrf") is None, reason="ppigrf (the geo extra) is not installed")
 
@@ -109,7 +109,7 @@ def test_cli_reference_igrf_round_trip(run_cli, tmp_path):
 
 @needs_ppigrf
 def test_cli_xyz_file_needs_field_units(run_cli, write_columns):
-    from jaxcal.io import read_positions
+    from jaxcal.files.io import read_positions
 
     xyz = read_positions(data_file("adis16405_mag.csv"), "mag").xyz * 100.0  # mG -> nT
     path = write_columns("nt.csv", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2]})

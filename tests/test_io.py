@@ -6,8 +6,9 @@ import json
 import numpy as np
 import pytest
 
-from jaxcal import io, model
-from jaxcal.io import InputError
+from jaxcal.files import io
+from jaxcal.core import model
+from jaxcal.errors import InputError
 
 
 def xyz_rows(n, start=0):

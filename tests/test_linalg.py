@@ -1,4 +1,4 @@
-"""The written-out small linear algebra (`jaxcal._linalg`) and the compressed least-squares
+"""The written-out small linear algebra (`jaxcal.core._linalg`) and the compressed least-squares
 problem of the solvers (`solvers.Problem`), against numpy/LAPACK and the full residuals."""
 
 import jax
@@ -6,9 +6,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import _linalg as la
-from jaxcal import diagnostics as dg
-from jaxcal import model, simulator, solvers
+from jaxcal.core import _linalg as la
+from jaxcal.core import diagnostics as dg
+from jaxcal.core import model, solvers
+from jaxcal.sim import simulator
 
 
 def _spd(rng, n, spread):
@@ -146,7 +147,7 @@ def test_planarity_and_crb_without_lapack_match_numpy(unit):
 def test_masked_nan_rows_change_neither_the_sphere_fit_nor_the_solve(unit):
     """Masked rows may hold NaN: the sphere fit (the Thin-Shell intervals, the LM's second
     start candidate) used to read them and return NaN."""
-    from jaxcal import thinshell
+    from jaxcal.core import thinshell
 
     y, _ = unit
     yy = jnp.concatenate([y, jnp.full((4, 3), jnp.nan)])

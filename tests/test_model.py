@@ -1,4 +1,4 @@
-"""The sensor error model (eq. 5), σ (eq. 7) and the norm RMSE of `jaxcal.model`."""
+"""The sensor error model (eq. 5), σ (eq. 7) and the norm RMSE of `jaxcal.core.model`."""
 
 import math
 
@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import model
-from jaxcal.model import Params
+from jaxcal.core import model
+from jaxcal.core.model import Params
 
 
 def random_params(rng, n=None) -> Params:
@@ -209,7 +209,7 @@ def test_sigma_about_changes_smoothly_where_sigma_jumps_by_rounding():
     """Why the Thin-Shell search uses `sigma_about`: σ at points 1e-12..1e-9 apart (where a
     flat minimum's σ changes by ≈ ε of itself) jumps by ≈ 1e-13 of σ in `sigma`, which
     cancels |ŷ|² against |y|²; `sigma_about` moves by a few ε."""
-    from jaxcal import simulator
+    from jaxcal.sim import simulator
 
     sim = simulator.simulate(preset="adis16405-random", sensor="mag", seed=0)
     y, ref = jnp.asarray(sim.mag), 481.25

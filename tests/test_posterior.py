@@ -15,15 +15,15 @@ import numpy as np
 import pytest
 
 import jaxcal
-from jaxcal import diagnostics as dg
-from jaxcal import model
-from jaxcal.io import InputError
-from jaxcal.model import PARAM_KEYS
-from jaxcal.posterior import (
+from jaxcal.core import diagnostics as dg
+from jaxcal.core import model
+from jaxcal.errors import InputError
+from jaxcal.core.model import PARAM_KEYS
+from jaxcal.apps.posterior import (
     SAMPLE_KEYS, Prior, heading_uncertainty, laplace, laplace_batch, load_samples, log_posterior,
     log_posterior_batch, posterior,
 )
-from jaxcal.simulator import simulate
+from jaxcal.sim.simulator import simulate
 
 CONTRACT_KEYS = ["format", "version", "sensor", "units", "reference", "method", "params", "noise_sd",
                  "laplace_sd", "acceptance_fraction", "autocorr_time", "n_effective", "walkers", "steps", "seed"]
@@ -330,7 +330,7 @@ def test_heading_samples_errors(sweep):
 
 @pytest.fixture(scope="module")
 def session_csv(tmp_path_factory):
-    from jaxcal.io import write_csv
+    from jaxcal.files.io import write_csv
 
     d = tmp_path_factory.mktemp("post")
     sim = simulate(preset="adis16405-random", sensor="both", protocol="random", positions=M_GOOD, seed=5)
@@ -393,7 +393,7 @@ def test_cli_errors(run_cli, session_csv, tmp_path, write_text):
 
 def test_cli_heading_columns(run_cli, tmp_path):
     """`jaxcal heading --acc-posterior --mag-posterior` adds the three uncertainty columns."""
-    from jaxcal.io import write_csv
+    from jaxcal.files.io import write_csv
 
     sim = simulate(preset="adis16405-random", sensor="both", protocol="random", positions=M_GOOD, seed=31)
     write_csv(tmp_path / "cal.csv", sim.columns())
@@ -460,7 +460,7 @@ def test_coverage_of_95_percent_intervals():
         hits[f"laplace {sensor}"] = _covered(lap.q025, lap.q975, truth)
         laps[sensor], data[sensor] = lap, (seeds, y, truth, ref)
         # the noise sd's interval (σ² ~ ν σ̂² / χ²_ν) covers the position sd too
-        from jaxcal.posterior import _noise_marginal
+        from jaxcal.apps.posterior import _noise_marginal
 
         true_sd = position_sd(sims[0], sensor)
         q = [_noise_marginal(float(s), float(lap.dof)) for s in np.asarray(lap.noise_sd)[:60]]

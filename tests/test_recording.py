@@ -13,13 +13,13 @@ import pytest
 from _emulator_helpers import assert_matches_sent, read_record, session
 
 import jaxcal
-from jaxcal import adis16405 as adis
-from jaxcal import model
-from jaxcal.bridges import Batch, StreamBridge
-from jaxcal.emulator import Emulator, make_session
-from jaxcal.recording import (POSITION_COLUMNS, RECORD_COLUMNS, Stillness, capture, coverage, find_still_intervals,
+from jaxcal.device import adis16405 as adis
+from jaxcal.core import model
+from jaxcal.device.bridges import Batch, StreamBridge
+from jaxcal.sim.emulator import Emulator, make_session
+from jaxcal.device.recording import (POSITION_COLUMNS, RECORD_COLUMNS, Stillness, capture, coverage, find_still_intervals,
                               format_coverage, format_rows, parse_protocol, protocol_steps, window_sd)
-from jaxcal.simulator import protocol_rotations
+from jaxcal.sim.simulator import protocol_rotations
 
 
 # --- record ------------------------------------------------------------------------------
@@ -34,7 +34,7 @@ def test_disconnect_mid_recording_leaves_every_sample_received(run_cli, tmp_path
     assert f"{out} holds the 777 samples received before that" in stderr
     assert "recorded 777 samples" in stdout and "[stopped:" in stdout
     # a valid CSV, read by the project's own reader, with every sample sent before the disconnect
-    table = jaxcal.io.read_table(out)
+    table = jaxcal.files.io.read_table(out)
     assert tuple(table.header) == RECORD_COLUMNS and len(table.rows) == 777
     assert_matches_sent(read_record(out), emu.sent, stream_time=True)
     assert len(emu.sent) == 777
@@ -82,7 +82,7 @@ def test_ctrl_c_ends_with_a_valid_file_and_a_summary(tmp_path):
 
 def test_rows_flushed_as_they_arrive(tmp_path):
     """A reader of the file sees each batch as soon as it is recorded."""
-    from jaxcal.recording import RecordResult, record
+    from jaxcal.device.recording import RecordResult, record
 
     seen = []
     out = tmp_path / "rec.csv"
@@ -109,7 +109,7 @@ def test_ctrl_c_between_writing_rows_and_counting_them_counts_them(tmp_path):
     """A Ctrl-C that lands after a batch is written but before it is counted (it did, now
     and then, in the test above: 266 rows in the file, "recorded 264 samples") is held
     until the count is made, so the summary names every row in the file."""
-    from jaxcal.recording import RecordResult, record
+    from jaxcal.device.recording import RecordResult, record
 
     class Interrupting(Batch):
         def __len__(self):  # called to count the batch, after it was written
@@ -203,7 +203,7 @@ def test_capture_then_calibrate_recovers_the_emulator_truth(run_cli, tmp_path):
     assert code == 0, stderr
     assert "wrote" in stdout and "36 of 36 positions" in stdout
     assert "coverage acc" in stdout and "rule met" in stdout.splitlines()[-3]
-    table = jaxcal.io.read_table(out)
+    table = jaxcal.files.io.read_table(out)
     assert tuple(table.header) == POSITION_COLUMNS
     assert table.numeric(["position"])[:, 0].tolist() == list(range(36))
     # each row is the mean of 100 still samples of its own position
@@ -233,7 +233,7 @@ def test_capture_resumes_after_the_port_vanished(run_cli, tmp_path):
     with Emulator("stream", session(protocol="paper-mag"), faults=[f"disconnect@{cut}"]) as emu:
         code, stdout, stderr = _capture(run_cli, emu, out, protocol="paper-mag")
     assert code == 2 and "went away" in stderr
-    assert jaxcal.io.read_table(out).numeric(["position"])[:, 0].tolist() == list(range(7))
+    assert jaxcal.files.io.read_table(out).numeric(["position"])[:, 0].tolist() == list(range(7))
     # without --resume the file is protected
     code, _, stderr = _capture(run_cli, emu, out, protocol="paper-mag")
     assert code == 2 and "pass --resume" in stderr
@@ -294,7 +294,7 @@ def test_capture_prompts_and_stops_on_q(tmp_path):
     assert len(asked) == 3 and asked[0].startswith("position 1/9 (0): place the unit") and "press Enter" in asked[0]
     assert res.done == 2 and res.new == 2
     assert any("continue with --resume" in s for s in said)
-    assert len(jaxcal.io.read_table(out).rows) == 2
+    assert len(jaxcal.files.io.read_table(out).rows) == 2
 
 
 def test_capture_prompt_on_closed_stdin(tmp_path):
@@ -316,8 +316,8 @@ def test_protocols_and_coverage():
     rng = np.random.default_rng(0)
     C = protocol_rotations("paper", "acc", None, rng)
     gravity = np.einsum("mji,j->mi", C, [0.0, 0.0, -1000.0])
-    # the count is the one jaxcal calibrate checks (jaxcal.diagnostics.coverage)
-    from jaxcal import diagnostics
+    # the count is the one jaxcal calibrate checks (jaxcal.core.diagnostics.coverage)
+    from jaxcal.core import diagnostics
     np.testing.assert_array_equal(coverage(gravity), np.asarray(diagnostics.coverage(gravity)))
     assert format_coverage(coverage(gravity), "acc").endswith("rule met")
     one_sweep = coverage(gravity[:12])
@@ -354,7 +354,7 @@ def test_segment_finds_every_still_interval_and_rejects_short_ones(run_cli, tmp_
     expected = [k for k in range(36) if k != 5]
     for row, k in zip(got.xyz, expected):
         assert np.abs(row - s.acc[s.position == k].mean(axis=0)).max() < 3.0
-    table = jaxcal.io.read_table(out)
+    table = jaxcal.files.io.read_table(out)
     n = table.numeric(["samples"])[:, 0]
     assert (n >= 100).all() and (n <= 150 + 10).all()
     assert len(pos) == len(idx)
@@ -404,7 +404,7 @@ def test_window_sd_and_still_intervals():
 
 @pytest.mark.parametrize("protocol,n", [("paper-acc", 36), ("paper-mag", 21), ("7", 7)])
 def test_emulator_session_has_the_protocol_positions(protocol, n):
-    from jaxcal import emulator
+    from jaxcal.sim import emulator
 
     s = emulator.make_session(protocol=protocol, hold=5, move=2)
     assert len(np.unique(s.position[s.position >= 0])) == n

@@ -5,7 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from jaxcal import io, model, simulator
+from jaxcal.files import io
+from jaxcal.core import model
+from jaxcal.sim import simulator
 
 NO_NOISE = {"acc": 0.0, "mag": 0.0}
 

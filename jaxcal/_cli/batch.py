@@ -23,9 +23,9 @@ way), 2 for input that cannot be read at all or bad options."""
 def add_arguments(p):
     import argparse
 
-    from ..diagnostics import CONDITION_LIMIT, MIN_PER_QUADRANT
-    from ..igrf import UNIT_CHOICES, add_place_arguments
-    from ..solvers import METHODS
+    from ..core.diagnostics import CONDITION_LIMIT, MIN_PER_QUADRANT
+    from ..apps.igrf import UNIT_CHOICES, add_place_arguments
+    from ..core.solvers import METHODS
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter  # keep the column list on its lines
     p.add_argument("input", metavar="INPUT", help="CSV with a unit column, a directory of per-unit CSVs, or an NPZ file")
@@ -64,7 +64,7 @@ def _check_options(args):
     import math
     import os
 
-    from ..io import InputError
+    from ..errors import InputError
 
     for name in ("max_rmse", "max_sigma", "max_condition", "max_angle_deg", "max_sf_deviation", "max_bias", "noise_sd"):
         v = getattr(args, name)
@@ -96,7 +96,7 @@ def _file_names(units) -> list[str]:
 
 
 def _connect(address):
-    from ..io import InputError
+    from ..errors import InputError
 
     try:
         from distributed import Client
@@ -112,12 +112,12 @@ def run(args):
     import numpy as np
 
     from .._config import use_cpu_cores
-    from ..batch import QA, calibrate_batch, read_batch
-    from ..io import save_json, write_csv
-    from ..solvers import Settings
+    from ..apps.batch import QA, calibrate_batch, read_batch
+    from ..files.io import save_json, write_csv
+    from ..core.solvers import Settings
     from .calibrate import parse_reference
 
-    use_cpu_cores()  # one CPU device per core, before JAX's first computation (see jaxcal.batch)
+    use_cpu_cores()  # one CPU device per core, before JAX's first computation (see jaxcal.apps.batch)
     _check_options(args)
     inp = read_batch(args.input, args.sensor, drop_invalid=args.drop_invalid)
     if inp.dropped:

@@ -6,7 +6,7 @@ the solve did not converge (the JSON is still written, with converged false)."""
 
 
 def add_arguments(p):
-    from ..solvers import METHODS
+    from ..core.solvers import METHODS
 
     p.add_argument("file", metavar="FILE.csv")
     p.add_argument("--sensor", choices=("acc", "mag"), help="which columns to use (not needed for an x,y,z file)")
@@ -20,7 +20,7 @@ def add_arguments(p):
     p.add_argument("--max-steps", type=int, default=256, help="step limit of the iterative solvers (default 256)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
     p.add_argument("--json", metavar="OUT.json", help="write the calibration JSON")
-    from ..igrf import UNIT_CHOICES, add_place_arguments
+    from ..apps.igrf import UNIT_CHOICES, add_place_arguments
 
     add_place_arguments(p, "reference (--reference igrf)")
     p.add_argument("--field-units", choices=UNIT_CHOICES, default=None,
@@ -30,8 +30,8 @@ def add_arguments(p):
 def parse_reference(args, units):
     """The reference magnitude from --reference: a plain number in the data's units, or
     `igrf`, the IGRF |F| at --lat/--lon/--alt-km/--date converted to the data's units."""
-    from .. import igrf
-    from ..io import InputError
+    from ..apps import igrf
+    from ..errors import InputError
 
     if str(args.reference).strip().lower() == "igrf":
         if units == "mg":
@@ -60,10 +60,11 @@ def run(args):
     import sys
     import warnings
 
-    from .. import model
-    from ..calibration import calibrate
-    from ..io import InputError, read_positions, save_json
-    from ..solvers import Settings
+    from ..core import model
+    from ..apps.calibration import calibrate
+    from ..errors import InputError
+    from ..files.io import read_positions, save_json
+    from ..core.solvers import Settings
 
     pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid)
     if pos.dropped:

@@ -5,7 +5,7 @@ bound, sigma after as a ratio to the best method, iterations, failures and warm 
 
 
 def add_arguments(p):
-    from ..compare import PROBLEMS, STRATEGIES
+    from ..apps.compare import PROBLEMS, STRATEGIES
 
     p.add_argument("--units", type=int, default=50, help="simulated units per problem (default 50)")
     p.add_argument("--seed", type=int, default=0)
@@ -17,8 +17,9 @@ def add_arguments(p):
 
 
 def run(args):
-    from ..compare import compare, format_table
-    from ..io import InputError, save_json
+    from ..apps.compare import compare, format_table
+    from ..errors import InputError
+    from ..files.io import save_json
 
     if args.units < 2:
         raise InputError(f"--units must be at least 2, got {args.units}")

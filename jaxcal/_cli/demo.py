@@ -20,8 +20,8 @@ def run(args):
     import sys
     import time
 
-    from .. import demo
-    from ..io import save_json
+    from ..sim import demo
+    from ..files.io import save_json
 
     t0 = time.perf_counter()
     plots = not args.no_plots

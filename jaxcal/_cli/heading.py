@@ -19,7 +19,7 @@ def add_arguments(p):
     p.add_argument("--out", metavar="OUT.csv", help="output file (default: standard output)")
     p.add_argument("--acc-posterior", metavar="A.npz", help="accelerometer posterior samples (jaxcal posterior --samples): adds heading_sd_deg, heading_q025_deg, heading_q975_deg")
     p.add_argument("--mag-posterior", metavar="M.npz", help="magnetometer posterior samples (with --acc-posterior)")
-    from ..igrf import add_place_arguments
+    from ..apps.igrf import add_place_arguments
 
     add_place_arguments(p, "declination (instead of --declination)")
 
@@ -29,8 +29,8 @@ def declination(args):
     stderr), else 0."""
     import sys
 
-    from .. import igrf
-    from ..io import InputError
+    from ..apps import igrf
+    from ..errors import InputError
 
     if igrf.place_given(args):
         if args.declination is not None:
@@ -43,8 +43,9 @@ def declination(args):
 
 def load_sensor_cal(path, sensor):
     """Parameters of a calibration JSON, checked to be for `sensor`."""
-    from .. import model
-    from ..io import SENSOR_UNITS, InputError, load_calibration
+    from ..core import model
+    from ..errors import InputError
+    from ..files.io import SENSOR_UNITS, load_calibration
 
     rec = load_calibration(path)
     if rec["sensor"] not in (None, sensor):
@@ -60,9 +61,10 @@ def run(args):
 
     import numpy as np
 
-    from .. import model
-    from ..heading import attitude
-    from ..io import InputError, read_pairs, write_csv
+    from ..core import model
+    from ..apps.heading import attitude
+    from ..errors import InputError
+    from ..files.io import read_pairs, write_csv
 
     if args.uncalibrated and (args.acc_cal or args.mag_cal):
         raise InputError("give --uncalibrated or calibration files, not both")
@@ -90,7 +92,7 @@ def run(args):
         ids = ids.astype(np.int64)  # position 3 comes back as 3, not 3.0 (ids are read as floats)
     cols = {"position": ids} if ids is not None else {}
     cols.update({"pitch_deg": pitch, "roll_deg": roll, "heading_deg": psi})
-    from ..posterior import heading_columns
+    from ..apps.posterior import heading_columns
 
     cols.update(heading_columns(args, *raw, declination_deg=decl))  # {} without --*-posterior
     write_csv(args.out or sys.stdout, cols)

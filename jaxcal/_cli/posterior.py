@@ -2,7 +2,7 @@ HELP = "posterior of the nine calibration parameters (emcee, or the Laplace appr
 DESCRIPTION = """Sample the posterior of the nine sensor-error-model parameters and the noise sd of one
 sensor's static positions (emcee, walkers started around the least-squares optimum), or with
 --method laplace take the Laplace approximation only (milliseconds; the sampler fields of the
-JSON are null). --json writes the jaxcal.posterior JSON (mean, sd, q025, q500, q975 of every
+JSON are null). --json writes the jaxcal.apps.posterior JSON (mean, sd, q025, q500, q975 of every
 parameter, the Laplace sd beside them, acceptance fraction, autocorrelation times, effective
 samples); --samples writes the samples (NPZ, JSON units, angles in degrees; read by
 jaxcal heading --acc-posterior/--mag-posterior); --plot draws a corner plot (matplotlib).
@@ -32,9 +32,10 @@ def run(args):
     import sys
     import warnings
 
-    from ..io import InputError, read_positions, save_json
-    from ..model import PARAM_KEYS
-    from ..posterior import corner_plot, posterior
+    from ..errors import InputError
+    from ..files.io import read_positions, save_json
+    from ..core.model import PARAM_KEYS
+    from ..apps.posterior import corner_plot, posterior
     from .calibrate import parse_reference
 
     if args.plot and importlib.util.find_spec("matplotlib") is None:

@@ -11,7 +11,7 @@ device (/dev/ttyUSB0, COM3) or a pyserial URL (socket://host:port, rfc2217://hos
 def add_bridge_arguments(p):
     """Options shared by `record` and `capture`."""
     p.add_argument("--port", required=True, metavar="URL", help="serial device or pyserial URL")
-    from ..bridges import BRIDGES
+    from ..device.bridges import BRIDGES
 
     p.add_argument("--bridge", required=True, choices=BRIDGES)
     p.add_argument("--baud", type=int, default=115200,
@@ -32,7 +32,7 @@ def open_bridge(args):
     """The bridge of `--bridge/--port/...`, opened."""
     import sys
 
-    from ..bridges import make_bridge
+    from ..device.bridges import make_bridge
 
     if args.rate is not None and args.bridge != "usb-iss":
         print(f"jaxcal {args.command}: note: --rate is ignored with --bridge {args.bridge} "
@@ -54,8 +54,8 @@ def add_arguments(p):
 def run(args):
     import sys
 
-    from ..bridges import BridgeError
-    from ..recording import RecordResult, check_record_args, record
+    from ..device.bridges import BridgeError
+    from ..device.recording import RecordResult, check_record_args, record
 
     check_record_args(args.out, args.count, args.duration)  # before touching the port
     res = RecordResult(0, 0.0, "")

@@ -16,8 +16,8 @@ def add_arguments(p):
 
 
 def run(args):
-    from ..io import InputError
-    from ..recording import Stillness, segment, write_positions
+    from ..errors import InputError
+    from ..device.recording import Stillness, segment, write_positions
 
     res = segment(args.file, window=args.window, min_samples=args.min_samples,
                   crit=Stillness(args.gyro_sd, args.acc_sd))

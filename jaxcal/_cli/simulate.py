@@ -5,7 +5,7 @@ attitudes -> true specific force and Earth field -> raw readings through the inv
 
 
 def add_arguments(p):
-    from ..simulator import PRESETS, PROTOCOLS
+    from ..sim.simulator import PRESETS, PROTOCOLS
 
     p.add_argument("--preset", default="adis16405-table1", choices=PRESETS,
                    help="adis16405-table1: the paper's Table I SEM; adis16405-random: a unit drawn from data-sheet tolerances")
@@ -23,9 +23,9 @@ def add_arguments(p):
 
 
 def run(args):
-    from .. import model
-    from ..io import save_json, write_csv
-    from ..simulator import simulate
+    from ..core import model
+    from ..files.io import save_json, write_csv
+    from ..sim.simulator import simulate
 
     sim = simulate(preset=args.preset, sensor=args.sensor, protocol=args.protocol, positions=args.positions,
                    seed=args.seed, samples=args.samples, per_sample=args.per_sample,

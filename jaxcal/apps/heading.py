@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import model  # noqa: F401  (switches on float64)
+from ..core import model  # noqa: F401  (switches on float64)
 
 CONVENTIONS = ("ned", "paper")
 #: The `paper` convention as an axis mapping: body x (forward) = sensor +y, body y (right)

@@ -15,7 +15,7 @@ complete row whatever stops the recording (Ctrl-C, a crash, an unplugged adapter
 **Positions file** (`capture`, `segment`): `POSITION_COLUMNS`, one row per static
 position: its `position` index, the mean acc (mg), mag (mG), gyro (°/s) and temperature,
 the number of samples averaged, the largest per-axis sample sd of acc and gyro, and the
-time span. `jaxcal.io.read_positions` reads it.
+time span. `jaxcal.files.io.read_positions` reads it.
 
 **Stillness**: a window of samples is still when the sample standard deviation of every
 gyro axis is <= `gyro_sd` (°/s) and of every accelerometer axis <= `acc_sd` (mg). The
@@ -24,7 +24,7 @@ defaults (3 °/s, 30 mg) sit at about 3× the data-sheet output noise without fi
 does. (A slow rotation at a constant rate keeps both sds low and is not caught.)
 
 **Coverage** (the paper's rule: >= 3 positions per quadrant per axis) is counted by
-`jaxcal.diagnostics.coverage`, the same count `jaxcal calibrate` checks afterwards, on the
+`jaxcal.core.diagnostics.coverage`, the same count `jaxcal calibrate` checks afterwards, on the
 raw position means (the ADIS16405's biases are small against 1 g and the Earth's field).
 """
 
@@ -42,7 +42,7 @@ import time
 import numpy as np
 
 from . import adis16405 as adis
-from .io import InputError
+from ..errors import InputError
 
 RECORD_COLUMNS = ("t", "seq", "supply_v", "gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z",
                   "mag_x", "mag_y", "mag_z", "temp_c", "aux_v", "nd", "ea", "diag")
@@ -97,13 +97,13 @@ def protocol_steps(spec) -> list[str]:
 
 def coverage(vectors) -> np.ndarray:
     """(3, 4) positions per quadrant per axis of raw position means (`diagnostics.coverage`)."""
-    from .diagnostics import coverage as count
+    from ..core.diagnostics import coverage as count
 
     return count(np.asarray(vectors, dtype=float).reshape(-1, 3)).astype(int)
 
 
 def format_coverage(counts: np.ndarray, sensor: str) -> str:
-    from .diagnostics import MIN_PER_QUADRANT, coverage_report
+    from ..core.diagnostics import MIN_PER_QUADRANT, coverage_report
 
     met, cells = coverage_report(counts)
     short = int(np.maximum(0, MIN_PER_QUADRANT - np.asarray(counts)).sum())
@@ -478,7 +478,7 @@ def find_still_intervals(gyro, acc, *, window: int, crit: Stillness) -> list[tup
 def segment(path, *, window: int = 64, min_samples: int = 100, crit: Stillness = Stillness()) -> SegmentResult:
     """Find the still intervals of a record file (see the module docstring) and average
     each one of at least `min_samples` samples into a position."""
-    from .io import read_table
+    from ..files.io import read_table
 
     if window < 2:
         raise InputError(f"--window must be at least 2 samples, got {window}")

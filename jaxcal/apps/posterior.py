@@ -1,8 +1,8 @@
 """Parameter uncertainty: the posterior of the nine SEM parameters (emcee), its Laplace
 approximation, and the heading uncertainty it implies.
 
-    post = jaxcal.posterior(positions, reference)              # emcee, 32 walkers × 5000 steps
-    post.summary                                               # the `jaxcal.posterior` JSON dict
+    post = jaxcal.apps.posterior(positions, reference)              # emcee, 32 walkers × 5000 steps
+    post.summary                                               # the `jaxcal.apps.posterior` JSON dict
     post.samples                                               # (S, 10): PARAM_KEYS + noise_sd, JSON units
 
 ## The model
@@ -21,7 +21,7 @@ Priors (`Prior`, all overridable):
   within ±30°, scale factors in [0.2, 5], biases within ±2 |y| — which a real sensor never
   reaches, so the posterior is the likelihood's.
 * **datasheet** (`Prior.datasheet(sensor, reference)`): the same bounds plus independent
-  Gaussians from the ADIS16405 data sheet (`jaxcal.simulator.DATASHEET`): angles
+  Gaussians from the ADIS16405 data sheet (`jaxcal.sim.simulator.DATASHEET`): angles
   N(0, non-orthogonality), scale factors N(mid, half-range) of actual / nominal
   sensitivity, biases N(0, initial bias 1σ) — in mg / mG; `unit_scale` converts, `widen`
   multiplies every sd.
@@ -85,10 +85,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import diagnostics as dg
-from . import model
-from .io import InputError
-from .model import PARAM_KEYS
+from ..core import diagnostics as dg
+from ..core import model
+from ..errors import InputError
+from ..core.model import PARAM_KEYS
 
 POSTERIOR_FORMAT = "jaxcal.posterior"
 POSTERIOR_VERSION = 1
@@ -144,7 +144,7 @@ class Prior(NamedTuple):
         or 'mag'): angles N(0, non-orthogonality), scale factors N(mid, half-range) of the
         actual/nominal sensitivity, biases N(0, bias 1σ · `unit_scale`) (the data sheet's
         mg / mG times `unit_scale` gives the data's units); every sd times `widen`."""
-        from .simulator import DATASHEET
+        from ..sim.simulator import DATASHEET
 
         if sensor not in DATASHEET:
             raise ValueError(f"no data-sheet prior for sensor {sensor!r}; use acc or mag")
@@ -390,7 +390,7 @@ def laplace(positions, reference, vector, *, noise_sd=None, prior: Prior | None 
 
 @jax.jit
 def _batch_fit(y, reference):
-    from .solvers import solve
+    from ..core.solvers import solve
 
     out = jax.vmap(lambda yy, rr: solve(yy, rr, method="lm"))(y, reference)
     return out.vector, out.status
@@ -469,7 +469,7 @@ class Posterior:
 
     `samples` (S, 10): columns `SAMPLE_KEYS` (the nine `PARAM_KEYS`, then `noise_sd`), in
     the calibration JSON's units (angles in degrees) — the MCMC chain after burn-in and
-    thinning, or draws from the Laplace approximation. `summary`: the `jaxcal.posterior`
+    thinning, or draws from the Laplace approximation. `summary`: the `jaxcal.apps.posterior`
     JSON dict. `chain` (steps, walkers, ndim): the raw emcee chain in model units with log σ
     as the 10th column (None for Laplace). `laplace`: the `Laplace` approximation.
     `calibration`: the least-squares `Calibration` the walkers started from."""

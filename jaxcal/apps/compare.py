@@ -24,10 +24,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import diagnostics as dg
-from . import model
-from .simulator import simulate
-from .solvers import METHODS, STATUS, Settings, solve
+from ..core import diagnostics as dg
+from ..core import model
+from ..sim.simulator import simulate
+from ..core.solvers import METHODS, STATUS, Settings, solve
 
 PROBLEMS = {
     "table1-mag": dict(preset="adis16405-table1", sensor="mag"),

@@ -9,7 +9,7 @@ The iterative methods work on the **compressed problem** (`Problem`, `compress`)
 residuals are linear in the ten quadric coefficients, so the m residuals of a unit can be
 replaced by ten with the same sum of squares, Gauss–Newton matrix and gradient (Lᵀ q(θ),
 with L the Cholesky factor of the features' Gram matrix). Their cost per step no longer
-grows with m, and all small linear algebra is written out (`jaxcal._linalg`), so that under
+grows with m, and all small linear algebra is written out (`jaxcal.core._linalg`), so that under
 vmap a step is a few fused loops over the units, with no LAPACK call per unit.
 
 Methods:
@@ -24,7 +24,7 @@ Methods:
   `bfgs` — optimistix's `BFGS` on ½ Σ r². All run through `optx.least_squares` /
   `optx.minimise` with `throw=False`, from the ellipsoid fit (or a sphere fit when that has
   the lower σ).
-* `thinshell` — the paper's search (`jaxcal.thinshell`), `default` or `faithful` mode, on
+* `thinshell` — the paper's search (`jaxcal.core.thinshell`), `default` or `faithful` mode, on
   σ of the full residuals.
 
 The iterative solvers work on normalised parameters (angles, scale factors, bias / |y|)

@@ -26,7 +26,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from . import _config  # noqa: F401  (float64 for all calibration work)
+from .. import _config  # noqa: F401  (float64 for all calibration work)
 
 #: The nine parameter names of the calibration JSON, in the order of `to_vector`.
 PARAM_KEYS = (
@@ -40,6 +40,17 @@ PARAM_KEYS = (
     "b_y",
     "b_z",
 )
+
+#: Conventions shared by every layer: the parameter count, where each group sits in the
+#: vector of `to_vector`, the fewest positions that can determine the nine parameters, and
+#: the units of the recorder's columns.
+N_PARAMS = len(PARAM_KEYS)
+ANGLES, SCALE_FACTORS, BIASES = slice(0, 3), slice(3, 6), slice(6, 9)
+MIN_POSITIONS = N_PARAMS
+SENSOR_UNITS = {"acc": "mg", "mag": "mG"}
+#: The JSON carries the angles in degrees; `Params` holds radians. Multiply a vector in model
+#: units by `JSON_SCALE` to get JSON units (and divide to go back).
+JSON_SCALE = np.array([180.0 / math.pi] * 3 + [1.0] * 6)
 
 
 class Params(eqx.Module):
@@ -152,7 +163,7 @@ def residuals_about(base: Params, delta: Params, y_m: Float[Array, "m 3"], refer
     Here r = r(base) + Δr, with Δŷ = ΔM (y − b) + M Δ(y − b) and Δr = Δŷ · (2ŷ + Δŷ) from
     the parameter differences: the rounding of r(base) is the same at every delta, and Δr
     is exact to ε|Δr|. So σ at nearby points can be compared to ε of σ, which is what an
-    interval search on σ needs (`jaxcal.thinshell`)."""
+    interval search on σ needs (`jaxcal.core.thinshell`)."""
     a = [base.alpha_yx, base.alpha_zx, base.alpha_zy]
     da = [delta.alpha_yx, delta.alpha_zx, delta.alpha_zy]
     s = [base.sf[..., i] for i in range(3)]

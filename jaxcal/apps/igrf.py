@@ -1,13 +1,13 @@
 """The Earth's field from the International Geomagnetic Reference Field, for the reference
 magnitude |F| of a magnetometer calibration and the declination of a heading.
 
-    F, inclination, declination = jaxcal.igrf.field(50.10, 14.39, 0.3, "2011-09-09")
-    ref_mG = jaxcal.igrf.reference(50.10, 14.39, 0.3, "2011-09-09", units="mG")
+    F, inclination, declination = jaxcal.apps.igrf.field(50.10, 14.39, 0.3, "2011-09-09")
+    ref_mG = jaxcal.apps.igrf.reference(50.10, 14.39, 0.3, "2011-09-09", units="mG")
 
 The field comes from ppigrf (pure Python, ships its coefficient file, works offline), the
 optional `geo` extra: `pip install 'jaxcal[geo]'`. `model_name()` says which IGRF generation
 the installed ppigrf carries (IGRF-14 for ppigrf 2.1). Inclination is positive down,
-declination positive east (the conventions of `jaxcal.heading` and `jaxcal.simulator`).
+declination positive east (the conventions of `jaxcal.apps.heading` and `jaxcal.sim.simulator`).
 
 The paper (Šipoš et al. 2012) used |F| = 0.48125 G from IGRF-11 for its site; IGRF-14 gives
 48 875 nT at 50.10° N, 14.39° E, 0.3 km on 2011-09-09 (the paper does not give its site).
@@ -20,7 +20,7 @@ import math
 import os
 from typing import NamedTuple
 
-from .io import InputError
+from ..errors import InputError
 
 #: nT per unit of each supported field unit (1 G = 1e5 nT, 1 mG = 100 nT, 1 µT = 1000 nT).
 UNITS = {"nT": 1.0, "uT": 1e3, "µT": 1e3, "mG": 100.0, "G": 1e5}
@@ -45,8 +45,8 @@ class IGRFField(NamedTuple):
         return convert(self.magnitude_nt, units)
 
     def simulator_field(self):
-        """The same field as a `jaxcal.simulator.Field` (mG), to simulate a session at the place."""
-        from .simulator import Field
+        """The same field as a `jaxcal.sim.simulator.Field` (mG), to simulate a session at the place."""
+        from ..sim.simulator import Field
 
         return Field(magnitude=self.magnitude("mG"), inclination_deg=self.inclination_deg,
                      declination_deg=self.declination_deg)

@@ -18,10 +18,9 @@ import os
 
 import numpy as np
 
-from .model import PARAM_KEYS
+from ..core.model import MIN_POSITIONS, PARAM_KEYS, SENSOR_UNITS
+from ..errors import InputError
 
-SENSOR_UNITS = {"acc": "mg", "mag": "mG"}
-MIN_POSITIONS = 9
 
 CALIBRATION_FORMAT = "jaxcal.calibration"
 CALIBRATION_VERSION = 1
@@ -29,11 +28,6 @@ CALIBRATION_KEYS = (
     "format", "version", "sensor", "units", "reference", "method", "params",
     "sigma_before", "sigma_after", "rmse_before", "rmse_after", "converged", "iterations", "n_positions",
 )
-
-
-class InputError(ValueError):
-    """Bad input: the message says what is wrong and what to do. The CLI prints it on one
-    line and exits with code 2."""
 
 
 @dataclasses.dataclass

@@ -4,7 +4,7 @@
 
 `positions` is an (m, 3) array in any units, `reference` the known magnitude |y| in the same
 units (1000 for an accelerometer in mg; the local field for a magnetometer). The engines are
-in `jaxcal.solvers` (pure, jitted); this module validates on the host, calls one of them and
+in `jaxcal.core.solvers` (pure, jitted); this module validates on the host, calls one of them and
 adds σ/RMSE before and after, diagnostics and the Cramér–Rao bound.
 """
 
@@ -19,11 +19,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import diagnostics as dg
-from . import model
-from .io import calibration_record
-from . import _aot
-from .solvers import METHODS, STATUS, Settings, Solved, compress, solve
+from ..core import diagnostics as dg
+from ..core import model
+from ..files.io import calibration_record
+from .. import _aot
+from ..core.solvers import METHODS, STATUS, Settings, Solved, compress, solve
 
 _REASONS = {
     "converged": "converged",
@@ -119,7 +119,7 @@ def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str =
     settings = dataclasses.replace(settings, thinshell_mode=thinshell_mode)
     lo = hi = None
     if method == "thinshell" and intervals:
-        from .thinshell import initial_intervals
+        from ..core.thinshell import initial_intervals
 
         lo, hi = _intervals_from_dict(intervals, *initial_intervals(jnp.asarray(y), reference))
     if noise_sd is not None and not (noise_sd > 0 and math.isfinite(noise_sd)):

@@ -1,10 +1,10 @@
 """The paper, reproduced: Table I, Table II and Fig. 4/5 of Šipoš, Roháč & Nováček (2012)
 on the bundled ADIS16405 sessions.
 
-    result = jaxcal.demo.reproduce()          # calibrate MAG and ACC, heading before/after
-    print(jaxcal.demo.table1(result))
-    print(jaxcal.demo.table2(result))
-    jaxcal.demo.figures(result, "jaxcal-demo")  # needs matplotlib
+    result = jaxcal.sim.demo.reproduce()          # calibrate MAG and ACC, heading before/after
+    print(jaxcal.sim.demo.table1(result))
+    print(jaxcal.sim.demo.table2(result))
+    jaxcal.sim.demo.figures(result, "jaxcal-demo")  # needs matplotlib
 
 The sessions are simulated (`data/make_data.py`; the simulator's `adis16405-table1` preset,
 so the paper's Table I models are the truth, plus unmodelled errors sized to resemble the
@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 
-from .io import InputError
+from ..errors import InputError
 
 #: The bundled sessions (see data/README.md).
 MAG_FILE = "adis16405_mag.csv"
@@ -128,7 +128,7 @@ class DemoResult:
 
     def to_json(self) -> dict:
         """The demo's numbers as a JSON-able dict (what `jaxcal demo --json` writes)."""
-        from . import model
+        from ..core import model
 
         def sensor(s: SensorResult):
             return {
@@ -171,9 +171,9 @@ def _rms(x):
 def _calibrate_sensor(sensor, reference, data_dir, methods) -> SensorResult:
     import warnings
 
-    from . import model
-    from .calibration import calibrate
-    from .io import read_positions
+    from ..core import model
+    from ..apps.calibration import calibrate
+    from ..files.io import read_positions
 
     path = data_file(f"adis16405_{sensor}.csv", data_dir)
     pos = read_positions(path, sensor)
@@ -188,9 +188,9 @@ def _calibrate_sensor(sensor, reference, data_dir, methods) -> SensorResult:
 
 
 def _heading(mag: SensorResult, acc: SensorResult, declination_deg, data_dir, methods) -> HeadingResult:
-    from . import model
-    from .heading import attitude
-    from .io import read_pairs, read_table
+    from ..core import model
+    from ..apps.heading import attitude
+    from ..files.io import read_pairs, read_table
 
     path = data_file(HEADING_FILE, data_dir)
     a, m, _, _ = read_pairs(path)
@@ -254,7 +254,7 @@ def table1(result: DemoResult) -> str:
     """Table I: estimated sensor error models and norm RMSE before/after, beside the paper.
     The `CRB sd` column is the Cramér–Rao sd of the last method's estimate (noise from its
     residuals): how far from the paper's (true) values an estimate can be expected to land."""
-    from . import model
+    from ..core import model
 
     methods = result.methods
     labels = [lab for _, lab in methods] + ["CRB sd", "paper"]

@@ -7,7 +7,7 @@ a per-axis quadratic nonlinearity and a small rotation of the magnetometer triad
 accelerometer triad (neither is in the nine-parameter model).
 
 Frames: navigation frame north-east-down; body frame x forward, y right, z down (see
-`jaxcal.heading`). The sensor frame is the body frame unless an axis mapping is given.
+`jaxcal.apps.heading`). The sensor frame is the body frame unless an axis mapping is given.
 Units: accelerometer mg (1 g = 1000 mg), magnetometer mG.
 """
 
@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
-from . import model
-from .heading import parse_axes
+from ..core import model
+from ..apps.heading import parse_axes
 
 PROTOCOLS = ("paper", "random", "heading-sweep")
 PRESETS = ("adis16405-table1", "adis16405-random")
@@ -253,7 +253,7 @@ def simulate(
     - `nonlinearity`: c of the per-axis error y_i + c · y_i·|y_i| / |y| (unmodelled).
     - `triad_rotation_deg`: size of a fixed random rotation of the magnetometer triad
       against the accelerometer triad (unmodelled; drawn with `seed`).
-    - `axes`: sensor-to-body mapping (see `jaxcal.heading`).
+    - `axes`: sensor-to-body mapping (see `jaxcal.apps.heading`).
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")

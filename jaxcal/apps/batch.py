@@ -74,10 +74,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import diagnostics as dg
-from . import model
-from .io import MIN_POSITIONS, InputError
-from .solvers import METHODS, STATUS, Settings, compress, solve
+from ..core import diagnostics as dg
+from ..core import model
+from ..errors import InputError
+from ..core.model import MIN_POSITIONS
+from ..core.solvers import METHODS, STATUS, Settings, compress, solve
 
 FLAGS = (
     "unreadable_input",
@@ -759,7 +760,7 @@ def read_batch(path, sensor: str | None = None, *, drop_invalid: bool = False) -
     """Read many units from a CSV with a `unit` column (and optionally `position`: rows with
     one (unit, position) are averaged), a directory of per-unit CSV files (unit = file
     stem; a file that cannot be read becomes an `unreadable_input` unit), or an NPZ file
-    (see `NPZ_KEYS`). Sensor columns as in `jaxcal.io`. With `drop_invalid` NaN/infinite
+    (see `NPZ_KEYS`). Sensor columns as in `jaxcal.files.io`. With `drop_invalid` NaN/infinite
     sample rows are left out before averaging; otherwise they stay, and flag their unit."""
     path = os.fspath(path)
     if os.path.isdir(path):
@@ -768,7 +769,7 @@ def read_batch(path, sensor: str | None = None, *, drop_invalid: bool = False) -
         raise InputError(f"{path}: no such file or directory")
     if path.lower().endswith(".npz"):
         return _read_npz(path, sensor)
-    from .io import read_table
+    from ..files.io import read_table
 
     table = read_table(path)
     names, xyz, sensor, units, dropped = _table_units(table, sensor, drop_invalid, _stem(path))
@@ -784,7 +785,7 @@ def _table_units(table, sensor, drop_invalid, default_name):
     """(names, list of (m_i, 3), sensor, units, dropped) of one table; units in order of
     first appearance, positions within a unit too. A unit all of whose rows are dropped
     keeps its name, with no positions."""
-    from .io import group_mean, sensor_columns
+    from ..files.io import group_mean, sensor_columns
 
     cols, sensor, units = sensor_columns(table, sensor)
     values = table.numeric(cols)
@@ -807,7 +808,7 @@ def _table_units(table, sensor, drop_invalid, default_name):
 
 
 def _read_directory(path, sensor, drop_invalid):
-    from .io import read_table
+    from ..files.io import read_table
 
     files = sorted(f for f in os.listdir(path) if f.lower().endswith(".csv"))
     if not files:
@@ -834,7 +835,7 @@ def _read_directory(path, sensor, drop_invalid):
 
 
 def _read_npz(path, sensor):
-    from .io import SENSOR_UNITS
+    from ..files.io import SENSOR_UNITS
 
     try:
         data = np.load(path, allow_pickle=False)

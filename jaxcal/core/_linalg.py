@@ -5,7 +5,7 @@ is a loop of tiny library calls (an SVD of a 10 × 9 matrix costs ≈ 8 µs a un
 than a whole Levenberg–Marquardt solve). Written out as scalar expressions, the same
 factorisations become a few fused element-wise loops over the unit axis when vmapped, and
 the programs contain no LAPACK call at all (which is also what lets several CPU devices run
-them side by side; see `jaxcal.batch`). For one unit they are as exact as LAPACK's
+them side by side; see `jaxcal.apps.batch`). For one unit they are as exact as LAPACK's
 (Cholesky and Householder QR are backward stable; `condition_number` is within 3e-4 of an
 SVD here).
 

@@ -2,7 +2,7 @@
 
 The emulator owns the master side of a pty (`os.openpty`); a client opens `emulator.path`
 like any serial port, through pyserial. It plays one of the three bridges of
-`jaxcal.bridges`:
+`jaxcal.device.bridges`:
 
 - `usb-iss`: a Devantech USB-ISS with an ADIS16405 on its SPI bus. It answers `5A 01`
   (version), `5A 02 <mode> <divisor>` (ACK, or a NACK on request), and `61 …` SPI transfers,
@@ -10,7 +10,7 @@ like any serial port, through pyserial. It plays one of the three bridges of
   across chip-select cycles), writes set one byte, `3E 00` as the first frame of a
   transfer starts a burst of 12 words, DIAG_STAT clears on read, and every burst delivers
   the next sample of the session (as if the IMU sampled faster than it is polled).
-- `stream`: a microcontroller sending jaxcal stream frames (see `jaxcal.bridges`), paced
+- `stream`: a microcontroller sending jaxcal stream frames (see `jaxcal.device.bridges`), paced
   at `rate` samples/s or as fast as the reader takes them (`rate=None`; the pty's flow
   control then blocks the sender, so nothing is lost).
 - `ascii`: the same as lines of 12 integers.
@@ -18,7 +18,7 @@ like any serial port, through pyserial. It plays one of the three bridges of
 What it sends comes from the simulator (`make_session`): the attitudes of a calibration
 protocol, held still for `hold` samples each and joined by smooth rotations of `move`
 samples, turned into raw accelerometer and magnetometer readings through the inverse SEM
-with per-sample noise (`jaxcal.simulator.simulate`), gyro rates from the motion plus bias
+with per-sample noise (`jaxcal.sim.simulator.simulate`), gyro rates from the motion plus bias
 and noise, then quantised to the LSB and clipped to each register's range
 (`adis16405.encode_burst`).
 
@@ -39,7 +39,7 @@ compare a recording with what was sent; `emulator.commands` logs what a usb-iss 
 
 From the command line (prints the pty path, serves until the session ends or Ctrl-C):
 
-    python -m jaxcal.emulator --bridge stream --rate 819.2 --protocol paper-acc
+    python -m jaxcal.sim.emulator --bridge stream --rate 819.2 --protocol paper-acc
 """
 
 from __future__ import annotations
@@ -59,9 +59,9 @@ import tty
 
 import numpy as np
 
-from . import adis16405 as adis
-from . import model
-from .bridges import BRIDGES, pack_frame
+from ..device import adis16405 as adis
+from ..core import model
+from ..device.bridges import BRIDGES, pack_frame
 
 _JUNK = np.frombuffer(bytes(b for b in range(33, 127) if b not in b",-0123456789"), dtype=np.uint8)
 FAULTS = ("garbage", "drop", "crc", "skip", "ea", "disconnect", "silence")
@@ -145,7 +145,7 @@ def make_session(*, protocol="paper-acc", preset: str = "adis16405-table1", hold
     - `rate`: samples/s (sets the timestamps and the gyro rates of the motion).
     - `noise_sd`: per-sample acc/mag noise sd (the simulator's data-sheet figures by default).
     """
-    from .recording import parse_protocol
+    from ..device.recording import parse_protocol
     from .simulator import protocol_rotations, simulate
 
     sim_protocol, sensors, count = parse_protocol(protocol)
@@ -661,7 +661,7 @@ class Emulator:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m jaxcal.emulator",
+    p = argparse.ArgumentParser(prog="python -m jaxcal.sim.emulator",
                                 description="Emulate an ADIS16405 behind a bridge on a pseudo-terminal; prints the port path.")
     p.add_argument("--bridge", choices=BRIDGES, default="stream")
     p.add_argument("--rate", type=float, default=adis.FULL_RATE_HZ,

@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg, model
-from .io import MIN_POSITIONS, InputError
+from ..errors import InputError
+from ..core.model import MIN_POSITIONS
 from .model import PARAM_KEYS
 
 #: The paper's coverage rule: at least this many positions per quadrant per axis.

@@ -4,7 +4,7 @@ Every port is opened with `serial.serial_for_url`, so a device path (`/dev/ttyUS
 `/dev/ttyACM0`, `COM3`) and pyserial's URLs (`loop://`, `socket://host:port`,
 `rfc2217://host:port`) all work. Each bridge yields `Batch`es of raw 16-bit burst words
 (ND/EA flags included) with a time and a sequence number; decoding to physical units is
-`jaxcal.adis16405.decode_burst`, with the gyro range in `bridge.gyro_range`.
+`jaxcal.device.adis16405.decode_burst`, with the gyro range in `bridge.gyro_range`.
 
 **usb-iss** — a Devantech USB-ISS USB-to-SPI adapter wired to the IMU
 (`shared/reference/USB-ISS.md`). On open: read the adapter version (`5A 01`, module id must
@@ -43,7 +43,7 @@ two's-complement codes (0..16383, 16383 = −1); each value is checked against i
 range. Lines that are not 12 such integers are counted in `bad_lines` and skipped. ASCII
 carries no ND/EA flags and no DIAG_STAT: those are recorded as 0.
 
-Failures raise `BridgeError` (a `jaxcal.io.InputError`): `PortVanished` when the port
+Failures raise `BridgeError` (a `jaxcal.files.io.InputError`): `PortVanished` when the port
 goes away, `Silence` when nothing valid arrives for `timeout` seconds (both name the bridge
 and the port).
 """
@@ -59,7 +59,7 @@ import time
 import numpy as np
 
 from . import adis16405 as adis
-from .io import InputError
+from ..errors import InputError
 
 BRIDGES = ("usb-iss", "stream", "ascii")
 

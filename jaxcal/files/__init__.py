@@ -1,0 +1,1 @@
+"""Files: reading positions and recordings, writing CSV and the calibration JSON."""
