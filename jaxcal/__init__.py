@@ -2,31 +2,77 @@
 electronic compass.
 
 The sensor error model lives in `jaxcal.core.model`; every engine imports it. JAX runs in
-float64 (`jax_enable_x64` is switched on when jaxcal is imported).
+float64 (`jax_enable_x64` is switched on when the model is imported).
+
+The package is layered (`tests/test_layers.py` holds it so):
+
+* `jaxcal.core` — the traced core: model, problem, engines, diagnostics, linear algebra;
+* `jaxcal.files` — reading and writing files;
+* `jaxcal.apps` — host-side applications: calibrate, batch, posterior, compare, heading;
+* `jaxcal.device` — the ADIS16405, serial bridges, recording (no JAX);
+* `jaxcal.sim` — simulator, emulator, the paper's demo.
+
+The public API is the list below. Names are imported when first used, so `import jaxcal`
+is cheap and a command loads only what it calls (the recorder never loads JAX).
 """
 
+from __future__ import annotations
+
+import importlib
 from importlib.metadata import PackageNotFoundError, version
 
-from .apps import igrf as igrf
-from ._config import use_cpu_cores as use_cpu_cores
-from .core import model as model
-from .apps.batch import BatchResult as BatchResult
-from .apps.batch import calibrate_batch as calibrate_batch
-from .apps.calibration import Calibration as Calibration
-from .apps.calibration import calibrate as calibrate
-from .apps.heading import attitude as attitude
-from .apps.heading import parse_axes as parse_axes
-from .errors import InputError as InputError
-from .files.io import load_calibration as load_calibration
-from .files.io import read_positions as read_positions
-from .core.model import Params as Params
-from .apps.posterior import Posterior as Posterior
-from .apps.posterior import Prior as Prior
-from .apps.posterior import laplace_batch as laplace_batch
-from .apps.posterior import posterior as posterior
-from .sim.simulator import simulate as simulate
-from .core.solvers import METHODS as METHODS
-from .core.solvers import Settings as Settings
+#: Public modules.
+_MODULES = {
+    "model": "jaxcal.core.model",
+    "engines": "jaxcal.core.engines",
+    "igrf": "jaxcal.apps.igrf",
+}
+#: Public name → the module that defines it.
+_API = {
+    "Params": "jaxcal.core.model",
+    "ENGINES": "jaxcal.core.engines",
+    "METHODS": "jaxcal.core.solvers",
+    "Settings": "jaxcal.core.solvers",
+    "solve": "jaxcal.core.engines",
+    # applications
+    "calibrate": "jaxcal.apps.calibration",
+    "Calibration": "jaxcal.apps.calibration",
+    "calibrate_batch": "jaxcal.apps.batch",
+    "BatchResult": "jaxcal.apps.batch",
+    "QA": "jaxcal.apps.batch",
+    "posterior": "jaxcal.apps.posterior",
+    "laplace": "jaxcal.apps.posterior",
+    "laplace_batch": "jaxcal.apps.posterior",
+    "Posterior": "jaxcal.apps.posterior",
+    "Prior": "jaxcal.apps.posterior",
+    "attitude": "jaxcal.apps.heading",
+    "parse_axes": "jaxcal.apps.heading",
+    "use_cpu_cores": "jaxcal._config",
+    # files
+    "read_positions": "jaxcal.files.io",
+    "load_calibration": "jaxcal.files.io",
+    "InputError": "jaxcal.errors",
+    # simulation
+    "simulate": "jaxcal.sim.simulator",
+}
+
+__all__ = sorted(_MODULES) + sorted(_API) + ["__version__"]
+
+
+def __getattr__(name):
+    if name in _MODULES:
+        value = importlib.import_module(_MODULES[name])
+    elif name in _API:
+        value = getattr(importlib.import_module(_API[name]), name)
+    else:
+        raise AttributeError(f"module 'jaxcal' has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__
+
 
 try:
     __version__ = version("jaxcal")

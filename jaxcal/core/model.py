@@ -28,29 +28,8 @@ from jaxtyping import Array, Float
 
 from .. import _config  # noqa: F401  (float64 for all calibration work)
 
-#: The nine parameter names of the calibration JSON, in the order of `to_vector`.
-PARAM_KEYS = (
-    "alpha_yx_deg",
-    "alpha_zx_deg",
-    "alpha_zy_deg",
-    "sf_x",
-    "sf_y",
-    "sf_z",
-    "b_x",
-    "b_y",
-    "b_z",
-)
-
-#: Conventions shared by every layer: the parameter count, where each group sits in the
-#: vector of `to_vector`, the fewest positions that can determine the nine parameters, and
-#: the units of the recorder's columns.
-N_PARAMS = len(PARAM_KEYS)
-ANGLES, SCALE_FACTORS, BIASES = slice(0, 3), slice(3, 6), slice(6, 9)
-MIN_POSITIONS = N_PARAMS
-SENSOR_UNITS = {"acc": "mg", "mag": "mG"}
-#: The JSON carries the angles in degrees; `Params` holds radians. Multiply a vector in model
-#: units by `JSON_SCALE` to get JSON units (and divide to go back).
-JSON_SCALE = np.array([180.0 / math.pi] * 3 + [1.0] * 6)
+from .conventions import (ANGLES, BIASES, JSON_SCALE, MIN_POSITIONS, N_PARAMS, PARAM_KEYS,  # noqa: F401
+                          SCALE_FACTORS, SENSOR_UNITS)
 
 
 class Params(eqx.Module):

@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 
-from ..core.model import MIN_POSITIONS, PARAM_KEYS, SENSOR_UNITS
+from ..core.conventions import MIN_POSITIONS, PARAM_KEYS, SENSOR_UNITS
 from ..errors import InputError
 
 
