@@ -17,10 +17,10 @@ Timed in the same run, all on the same units, float64 on the CPU:
 * jaxcal batch LM: `calibrate_batch(..., method="lm")`, warm (the first call, which
   compiles, is reported separately), including everything it returns (input checks,
   σ/RMSE, CRB, condition number, coverage, flags); also the engine alone (vmapped
-  `solvers.solve`, same chunks) to show what the diagnostics cost.
+  `engines.solve`, same chunks) to show what the diagnostics cost.
 * scipy: a loop of `scipy.optimize.least_squares(method="lm")` over `--scipy-sample` units
   (time scaled to all units), on `model.residuals` and its Jacobian (both jitted), from the
-  same start (`solvers.initial_vector`, jitted, inside the timed loop as in the batch),
+  same start (`problem.initial_vector`, jitted, inside the timed loop as in the batch),
   tolerances 1e-15 (tight: its answer is the reference for the parameter differences).
 * optimistix: plain `optx.least_squares` with `LevenbergMarquardt(rtol=1e-8, atol=1e-10)`
   (jaxcal's default tolerances) on `model.residuals`, no normalisation, vmapped over all
@@ -49,7 +49,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import jaxcal
-from jaxcal.core import model, solvers
+from jaxcal.core import engines, model
+from jaxcal.core import problem as pb
 from jaxcal.sim import simulator
 from jaxcal.apps.batch import CHUNK_PER_DEVICE, calibrate_batch, cpu_compiler_options
 
@@ -107,9 +108,9 @@ def time_batch(y, repeat):
 
 
 def time_engine(y, repeat):
-    """vmapped solvers.solve alone, in the batch's chunks (and with its compiler options),
+    """vmapped engines.solve alone, in the batch's chunks (and with its compiler options),
     on one device."""
-    f = jax.jit(jax.vmap(lambda a: solvers.solve(a, REF, method="lm").vector), compiler_options=cpu_compiler_options())
+    f = jax.jit(jax.vmap(lambda a: engines.solve(engines.LM(), a, REF).vector), compiler_options=cpu_compiler_options())
     c = CHUNK_PER_DEVICE
     f(y[:c]).block_until_ready()
     times = []
@@ -140,7 +141,7 @@ def time_scipy(y):
 
     res = jax.jit(lambda v, a: model.residuals(model.from_vector(v), a, REF))
     jac = jax.jit(jax.jacfwd(lambda v, a: model.residuals(model.from_vector(v), a, REF)))
-    start = jax.jit(lambda a: solvers.initial_vector(a, REF))
+    start = jax.jit(lambda a: pb.initial_vector(a, REF))
     a0 = jnp.asarray(y[0])
     res(start(a0), a0).block_until_ready(), jac(start(a0), a0).block_until_ready()
     out, nfev = [], []
@@ -161,7 +162,7 @@ def time_optimistix(y, repeat):
 
     def one(a):
         fn = lambda v, a: model.residuals(model.from_vector(v), a, REF)
-        sol = optx.least_squares(fn, solver, solvers.initial_vector(a, REF), a, throw=False)
+        sol = optx.least_squares(fn, solver, pb.initial_vector(a, REF), a, throw=False)
         return sol.value, sol.result == optx.RESULTS.successful
 
     f = jax.jit(jax.vmap(one))
@@ -250,7 +251,7 @@ def main():
           f"LM iterations mean {its.mean():.1f}, max {its.max()}")
     ev, et = time_engine(y, a.repeat)
     e = min(et)
-    print(f"  engine alone (vmapped solvers.solve, same chunks): {e:.2f} s = {e / a.units * 1e6:.0f} us/unit "
+    print(f"  engine alone (vmapped engines.solve, same chunks): {e:.2f} s = {e / a.units * 1e6:.0f} us/unit "
           f"(diagnostics and flags: the other {max(b - e, 0) / b:.0%})")
 
     if a.dask_workers:

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
-from jaxcal.core import model, solvers
+from jaxcal.core import model
+from jaxcal.core import problem as pb
 from jaxcal.apps.compare import PROBLEMS, STRATEGIES, compare, format_table
 
 
@@ -27,7 +28,7 @@ def scipy_baseline(problem):
     ref = problem.reference
     res = jax.jit(lambda v, y: model.residuals(model.from_vector(v), y, ref))
     jac = jax.jit(jax.jacfwd(lambda v, y: model.residuals(model.from_vector(v), y, ref)))
-    start = jax.jit(lambda y: solvers.initial_vector(y, ref))
+    start = jax.jit(lambda y: pb.initial_vector(y, ref))
     y0 = jnp.asarray(problem.y[0])
     res(start(y0), y0).block_until_ready(), jac(start(y0), y0).block_until_ready()
     vec, sig, status, its, times = [], [], [], [], []

@@ -21,7 +21,7 @@ ap = argparse.ArgumentParser()
 ap.add_argument("file", nargs="?", default=str(data_file("adis16405_mag.csv")))
 ap.add_argument("--sensor", default="mag", choices=("acc", "mag"))
 ap.add_argument("--reference", type=float, default=481.25, help="|y| in the file's units (default: the paper's 481.25 mG)")
-ap.add_argument("--method", default="thinshell", choices=jaxcal.METHODS)
+ap.add_argument("--method", default="thinshell", choices=list(jaxcal.ENGINES))
 ap.add_argument("--out", default="calibration.json")
 args = ap.parse_args()
 
@@ -29,7 +29,7 @@ positions = jaxcal.read_positions(args.file, args.sensor)  # averages rows of on
 cal = jaxcal.calibrate(positions.xyz, args.reference, method=args.method)
 
 print(f"{args.file}: {cal.n_positions} positions, {cal.method}: {cal.reason}")
-for key, value in jaxcal.core.model.to_dict(cal.params).items():
+for key, value in jaxcal.model.to_dict(cal.params).items():
     sd = cal.crb_sd.get(key)
     print(f"  {key:<13} {value:>10.4f}" + (f"   (CRB sd {sd:.2g})" if sd is not None else ""))
 print(f"  norm RMSE {cal.rmse_before:.3f} -> {cal.rmse_after:.3f} {positions.units}")
@@ -39,8 +39,8 @@ jaxcal.files.io.save_json(args.out, cal.to_json(sensor=positions.sensor, units=p
 print(f"wrote {args.out}")
 
 # Apply it: eq. 5 of the paper, y_p = T SF (y_m - b), on any readings of the same sensor.
-params = jaxcal.core.model.from_dict(jaxcal.load_calibration(args.out)["params"])
-corrected = np.asarray(jaxcal.core.model.apply(params, positions.xyz))
+params = jaxcal.model.from_dict(jaxcal.load_calibration(args.out)["params"])
+corrected = np.asarray(jaxcal.model.apply(params, positions.xyz))
 print(f"  |y| after: {np.linalg.norm(corrected, axis=1).min():.2f} .. {np.linalg.norm(corrected, axis=1).max():.2f}")
 
 # Where the reference comes from for a magnetometer: the IGRF at the place and date.

@@ -25,7 +25,7 @@ ap.add_argument("--seed", type=int, default=0)
 args = ap.parse_args()
 
 mag = jaxcal.read_positions(args.file, "mag")
-post = jaxcal.apps.posterior(mag.xyz, args.reference, steps=args.steps, seed=args.seed, sensor="mag", units="mG")
+post = jaxcal.posterior(mag.xyz, args.reference, steps=args.steps, seed=args.seed, sensor="mag", units="mG")
 s = post.summary
 print(f"{args.file}: emcee {s['walkers']} walkers x {s['steps']} steps, acceptance {s['acceptance_fraction']:.2f}, "
       f"{s['n_effective']} effective samples")
@@ -43,7 +43,7 @@ except ImportError as e:  # matplotlib is the optional `plot` extra
 
 # Heading uncertainty: both sensors' parameter samples through the tilt-compensated heading.
 acc = jaxcal.read_positions(data_file("adis16405_acc.csv"), "acc")
-acc_post = jaxcal.apps.posterior(acc.xyz, 1000.0, method="laplace", sensor="acc", units="mg")
+acc_post = jaxcal.posterior(acc.xyz, 1000.0, method="laplace", sensor="acc", units="mg")
 sweep_acc, sweep_mag, _, _ = jaxcal.files.io.read_pairs(data_file("adis16405_heading.csv"))
 h = heading_uncertainty(sweep_acc, sweep_mag, acc_post.samples, post.samples, declination_deg=3.0)
 print(f"heading sd over the {len(sweep_acc)} sweep positions: median {np.median(h['heading_sd_deg']):.3f} deg, "

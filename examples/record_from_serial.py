@@ -47,7 +47,7 @@ print(f"{len(seg.rows)} static positions found ({len(seg.rejected)} still interv
 positions = jaxcal.read_positions("positions.csv", "mag")
 cal = jaxcal.calibrate(positions.xyz, args.reference, method="thinshell")
 print(f"MAG: norm RMSE {cal.rmse_before:.2f} -> {cal.rmse_after:.2f} mG ({cal.reason})")
-for key, value in jaxcal.core.model.to_dict(cal.params).items():
+for key, value in jaxcal.model.to_dict(cal.params).items():
     print(f"  {key:<13} {value:>10.4f}")
 jaxcal.files.io.save_json("mag_calibration.json", cal.to_json(sensor="mag", units="mG"))
 print("wrote recording.csv, positions.csv, mag_calibration.json")

@@ -31,9 +31,15 @@ _MODULES = {
 _API = {
     "Params": "jaxcal.core.model",
     "ENGINES": "jaxcal.core.engines",
-    "METHODS": "jaxcal.core.solvers",
-    "Settings": "jaxcal.core.solvers",
     "solve": "jaxcal.core.engines",
+    "LM": "jaxcal.core.engines",
+    "GaussNewton": "jaxcal.core.engines",
+    "Dogleg": "jaxcal.core.engines",
+    "BFGS": "jaxcal.core.engines",
+    "ThinShell": "jaxcal.core.engines",
+    "Ellipsoid": "jaxcal.core.engines",
+    "Optimistix": "jaxcal.core.engines",
+    "Status": "jaxcal.core.status",
     # applications
     "calibrate": "jaxcal.apps.calibration",
     "Calibration": "jaxcal.apps.calibration",

@@ -44,12 +44,12 @@ def use_cpu_cores(n: int | None = None) -> int:
     before JAX's first computation, and leaves an explicit choice alone (`XLA_FLAGS`
     with `--xla_force_host_platform_device_count`, or `JAX_NUM_CPU_DEVICES`). Returns the
     number of CPU devices JAX will have."""
-    from jax._src import xla_bridge
-
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") \
-            or "JAX_NUM_CPU_DEVICES" in os.environ or xla_bridge.backends_are_initialized():
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") or "JAX_NUM_CPU_DEVICES" in os.environ:
         return len(jax.devices("cpu"))
     if n is None:
         n = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    jax.config.update("jax_num_cpu_devices", int(n))
+    try:
+        jax.config.update("jax_num_cpu_devices", int(n))
+    except RuntimeError:  # JAX has computed already: its devices are fixed (JAX says so by raising)
+        return len(jax.devices("cpu"))
     return int(n)

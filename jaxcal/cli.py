@@ -1,9 +1,10 @@
 """The `jaxcal` command line. Each subcommand lives in `jaxcal/_cli/<name>.py` with
-`HELP`, `add_arguments(parser)` and `run(args)`; heavy imports (JAX) happen inside `run`, so
-`--help` is instant.
+`HELP`, `add_arguments(parser)` and `run(args)`. Only the command being run builds its
+arguments (a command's options may come from the engine registry, which loads JAX), and
+heavy imports happen inside `run`, so `--help` and the recorder start fast.
 
 Bad input ends with a one-line message on stderr and exit code 2 (no traceback);
-`JAXCAL_DEBUG=1` shows the traceback.
+`JAXCAL_DEBUG=1` shows the traceback. `KeyboardInterrupt` ends with exit code 130.
 """
 
 from __future__ import annotations
@@ -25,7 +26,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with `command`, only that subcommand's arguments are built (the others
+    are listed with their help line)."""
     parser = _Parser(prog="jaxcal", description="Calibrate tri-axial magnetometers and accelerometers; tilt-compensated heading.")
     from . import __version__
 
@@ -35,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMANDS:
         mod = importlib.import_module(f"jaxcal._cli.{name}")
         p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
-        mod.add_arguments(p)
+        if command is None or name == command:
+            mod.add_arguments(p)
         p.set_defaults(_run=mod.run)
     return parser
 
@@ -59,13 +63,14 @@ def _glue_axis_values(argv: list[str]) -> list[str]:
 
 def main(argv=None) -> int:
     argv = _glue_axis_values(list(sys.argv[1:] if argv is None else argv))
-    args = build_parser().parse_args(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command if command in COMMANDS else None).parse_args(argv)
     from ._config import enable_compilation_cache
 
     enable_compilation_cache()
     try:
         code = args._run(args)
-    except (InputError, ValueError, OSError, KeyError) as e:
+    except (InputError, ValueError, OSError) as e:
         if os.environ.get("JAXCAL_DEBUG"):
             raise
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__

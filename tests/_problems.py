@@ -2,7 +2,13 @@
 
 import numpy as np
 
+from jaxcal.core.engines import ENGINES, ThinShell
 from jaxcal.sim import simulator
+
+
+def engine_for(method, mode="default"):
+    """The registry's engine of `method`, Thin-Shell in `mode`."""
+    return ThinShell(mode=mode) if method == "thinshell" else ENGINES[method]
 
 
 def poorly_conditioned(seed):

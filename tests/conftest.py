@@ -68,6 +68,12 @@ def run_cli(capsys):
     return run
 
 
+#: Subprocesses in the tests wait for the process to end (an event), never for a time goal:
+#: this only stops a hung child from holding CI to its own limit; no test's outcome depends
+#: on it on a loaded machine.
+HANG_GUARD_S = 1800
+
+
 @pytest.fixture
 def run_console(tmp_path):
     """The installed `jaxcal` console script (what a user types), run in `tmp_path`."""
@@ -78,8 +84,8 @@ def run_console(tmp_path):
     if exe is None:
         pytest.fail("the jaxcal console script is not installed: run pip install -e '.[test]'")
 
-    def run(*args, timeout: float = 120):
+    def run(*args):
         return subprocess.run([exe, *map(str, args)], cwd=tmp_path, capture_output=True, text=True,
-                              timeout=timeout)
+                              timeout=HANG_GUARD_S)
 
     return run

@@ -18,6 +18,7 @@ import warnings
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import HANG_GUARD_S
 
 import jaxcal
 from jaxcal.apps import batch
@@ -26,7 +27,9 @@ from jaxcal.sim import simulator
 from jaxcal.apps.batch import FLAGS, QA, calibrate_batch, pad_units, read_batch
 from jaxcal.files.io import load_calibration, read_positions, write_csv
 
-from _problems import normalised, poorly_conditioned
+from jaxcal.core.engines import ENGINES
+
+from _problems import engine_for, normalised, poorly_conditioned
 
 HEADER = ("unit,method,converged,reason,sigma_before,sigma_after,rmse_before,rmse_after,alpha_yx_deg,"
           "alpha_zx_deg,alpha_zy_deg,sf_x,sf_y,sf_z,b_x,b_y,b_z,n_positions,flags").split(",")
@@ -43,7 +46,7 @@ def _mag(seed):
 def _single(y, ref, method, mode="default"):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # coverage notes on 21 positions
-        return jaxcal.calibrate(y, ref, method=method, thinshell_mode=mode)
+        return jaxcal.calibrate(y, ref, method=engine_for(method, mode))
 
 
 # --- batch == calibrate ------------------------------------------------------------------
@@ -85,7 +88,7 @@ def test_batch_equals_calibrate_and_masked_rows_are_ignored(padded_units, method
     ref = 481.25
     mode = "faithful" if method == "faithful" else "default"
     m = "thinshell" if method == "faithful" else method
-    r = calibrate_batch(y, ref, mask=mask, method=m, thinshell_mode=mode)
+    r = calibrate_batch(y, ref, mask=mask, method=engine_for(m, mode))
     singles = [_single(a, ref, m, mode) for a in ys]
     v = np.array([model.to_vector(c.params) for c in singles])
     diff = np.abs(normalised(r.vector, ref) - normalised(v, ref))
@@ -374,7 +377,7 @@ SHARDING_SCRIPT = textwrap.dedent("""
 def test_sharding_over_two_devices_gives_the_one_device_result(tmp_path):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAXCAL_CACHE_DIR": "off"}
     proc = subprocess.run([sys.executable, "-c", SHARDING_SCRIPT], capture_output=True, text=True, env=env,
-                          timeout=300, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+                          timeout=HANG_GUARD_S, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     assert out["devices"] == 2 and out["same"]
@@ -399,8 +402,10 @@ def test_median_norms_match_numpy_over_the_valid_finite_rows():
 
 
 def test_cpu_compiler_options_drop_what_this_jaxlib_does_not_know(monkeypatch):
-    monkeypatch.setattr(batch, "CPU_COMPILER_OPTIONS",
-                        {**batch.CPU_COMPILER_OPTIONS, "xla_cpu_no_such_option_anywhere": True})
+    from jaxcal.apps.batch import unit
+
+    monkeypatch.setattr(unit, "CPU_COMPILER_OPTIONS",
+                        {**unit.CPU_COMPILER_OPTIONS, "xla_cpu_no_such_option_anywhere": True})
     batch.cpu_compiler_options.cache_clear()
     try:
         got = batch.cpu_compiler_options()
@@ -410,21 +415,17 @@ def test_cpu_compiler_options_drop_what_this_jaxlib_does_not_know(monkeypatch):
         batch.cpu_compiler_options.cache_clear()
 
 
-def test_lapack_methods_list_matches_the_compiled_programs():
-    """`LAPACK_METHODS` decides which methods may run on several CPU devices (LAPACK kernels
-    deadlock there): it must name exactly the methods whose chunk program calls LAPACK."""
+@pytest.mark.parametrize("name", list(ENGINES))
+def test_uses_lapack_matches_the_compiled_program(name):
+    """`uses_lapack` decides which engines may run on several CPU devices (LAPACK kernels
+    deadlock there): every registered engine must say truly whether its chunk program calls
+    LAPACK."""
     import re
 
-    from jaxcal.core.solvers import METHODS, Settings
-
-    bm = batch
-
+    engine = ENGINES[name]
     args = (jnp.ones((8, 12, 3)), jnp.ones((8, 12), bool), jnp.ones(8), jnp.ones(8), jnp.ones(8))
-    calls = {}
-    for method in METHODS:
-        txt = bm._unit_function(method, Settings(), False, True).lower(*args).as_text()
-        calls[method] = bool(re.search(r"lapack", txt))
-    assert {m for m, uses in calls.items() if uses} == set(bm.LAPACK_METHODS)
+    txt = batch._unit_function(engine, False, True).lower(*args).as_text()
+    assert bool(re.search(r"lapack", txt)) == engine.uses_lapack
 
 
 CORES_SCRIPT = textwrap.dedent("""
@@ -446,6 +447,6 @@ def test_use_cpu_cores(xla_flags, expect):
     env = {**os.environ, "XLA_FLAGS": xla_flags, "JAXCAL_CACHE_DIR": "off"}
     env.pop("JAX_NUM_CPU_DEVICES", None)
     proc = subprocess.run([sys.executable, "-c", CORES_SCRIPT, "3"], capture_output=True, text=True, env=env,
-                          timeout=120)
+                          timeout=HANG_GUARD_S)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == expect

@@ -4,12 +4,14 @@ unconverged solves; the CLI round trip."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
 
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 import pytest
 from scipy.optimize import least_squares
 
@@ -18,9 +20,9 @@ from jaxcal.core import model
 from jaxcal.sim import simulator
 from jaxcal.errors import InputError
 from jaxcal.files.io import load_calibration
-from jaxcal.core.solvers import Settings
+from jaxcal.core.engines import ENGINES, Optimistix, ThinShell
 
-from _problems import normalised, poorly_conditioned
+from _problems import engine_for, normalised, poorly_conditioned
 
 
 PROBLEMS = {
@@ -49,12 +51,24 @@ def problem(request):
 def _fit(problem, method, mode="default"):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # coverage warnings on 21 positions
-        return jaxcal.calibrate(problem["y"], problem["ref"], method=method, thinshell_mode=mode, noise_sd=problem["pos_sd"])
+        return jaxcal.calibrate(problem["y"], problem["ref"], method=engine_for(method, mode), noise_sd=problem["pos_sd"])
 
 
-@pytest.mark.parametrize("method", ["lm", "gn", "dogleg", "bfgs", "thinshell"])
+#: Every registered engine that searches for the least-squares optimum (all but the
+#: closed-form ellipsoid baseline, which has its own test), and optimistix solvers brought
+#: by the user through `Optimistix`: a new engine joins the table by being registered.
+OPTIMUM_ENGINES = {
+    **{n: e for n, e in ENGINES.items() if n != "ellipsoid"},
+    "optimistix-indirect-lm": Optimistix(optx.IndirectLevenbergMarquardt(rtol=1e-8, atol=1e-10)),
+    "optimistix-bfgs": Optimistix(optx.BFGS(rtol=1e-8, atol=1e-10)),
+}
+
+
+@pytest.mark.parametrize("method", list(OPTIMUM_ENGINES))
 def test_reaches_least_squares_optimum_and_truth(problem, method):
-    res = _fit(problem, method)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # coverage warnings on 21 positions
+        res = jaxcal.calibrate(problem["y"], problem["ref"], method=OPTIMUM_ENGINES[method], noise_sd=problem["pos_sd"])
     assert res.converged, res.reason
     rel = res.sigma_after / problem["sigma_ref"] - 1
     assert abs(rel) < 1e-6, f"{method} on {problem['name']}: sigma {res.sigma_after} vs reference {problem['sigma_ref']}"
@@ -87,22 +101,22 @@ def test_thinshell_is_not_called_converged_where_its_widths_ran_out():
     y = poorly_conditioned(16).acc
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        res = jaxcal.calibrate(y, 1000.0, method="thinshell", settings=Settings(rounds=32, sweeps=30, shrink=0.5))
+        res = jaxcal.calibrate(y, 1000.0, method=ThinShell(rounds=32, sweeps=30, shrink=0.5))
         lm = jaxcal.calibrate(y, 1000.0, method="lm")
     assert res.sigma_after / lm.sigma_after - 1 > 1e-4  # really short of the optimum
     assert not res.converged and "gradient test" in res.reason
 
 
 def test_thinshell_finish_keeps_a_step_that_lowers_sigma_and_refuses_one_that_raises_it():
-    """`thinshell.finish`, the end of the default mode: Gauss–Newton steps along the
+    """`ts.finish`, the end of the default mode: Gauss–Newton steps along the
     principal axes, each kept only if σ does not rise (beyond `FINISH_RTOL`)."""
-    from jaxcal.core import thinshell
+    from jaxcal.core.engines import thinshell as ts
 
     sim = simulator.simulate(preset="adis16405-random", sensor="acc", seed=1)
     y, ref = jnp.asarray(sim.acc), 1000.0
     best = np.asarray(model.to_vector(jaxcal.calibrate(sim.acc, ref, method="lm").params))
     sig = lambda v: float(model.sigma(model.from_vector(v), y, ref))
-    finish = lambda k: np.asarray(thinshell.finish(jnp.asarray(k), y, ref, steps=2))
+    finish = lambda k: np.asarray(ts.finish(jnp.asarray(k), y, ref, steps=2))
     # Near the optimum: the steps are taken and end on it.
     near = best * (1 + 1e-6 * np.arange(1, 10))
     assert np.abs(normalised(finish(near), ref) - normalised(best, ref)).max() <= 1e-10
@@ -111,7 +125,7 @@ def test_thinshell_finish_keeps_a_step_that_lowers_sigma_and_refuses_one_that_ra
     far = best.copy()
     far[3:6] *= [1.4, 0.7, 1.2]
     far[6:] += [300.0, -250.0, 400.0]
-    D, t = thinshell.principal_axes(jnp.asarray(far), y, ref)
+    D, t = ts.principal_axes(jnp.asarray(far), y, ref)
     assert sig(far + np.asarray(t @ D)) > 1.1 * sig(far)  # the step the finish must refuse
     np.testing.assert_array_equal(finish(far), far)
 
@@ -135,10 +149,10 @@ def test_faithful_thinshell_stalls_above_the_optimum():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             lm = jaxcal.calibrate(sim.mag, 481.25, method="lm")
-            faithful = jaxcal.calibrate(sim.mag, 481.25, method="thinshell", thinshell_mode="faithful")
+            faithful = jaxcal.calibrate(sim.mag, 481.25, method=ThinShell(mode="faithful"))
             default = jaxcal.calibrate(sim.mag, 481.25, method="thinshell")
         assert faithful.converged and "faithful" in faithful.reason
-        assert faithful.evaluations == 3 * 9 * Settings().faithful_sweeps
+        assert faithful.evaluations == 3 * 9 * ThinShell().faithful_sweeps
         gaps.append(faithful.sigma_after / lm.sigma_after - 1)
         default_gaps.append(abs(default.sigma_after / lm.sigma_after - 1))
     gaps = np.array(gaps)
@@ -153,7 +167,7 @@ def test_thinshell_intervals_can_be_overridden():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         # An interval for b_x that excludes the truth (−13.54 mg) pins the estimate inside it.
-        res = jaxcal.calibrate(y, 1000.0, method="thinshell", thinshell_mode="faithful", intervals={"b_x": (0.0, 10.0)})
+        res = jaxcal.calibrate(y, 1000.0, method=ThinShell(mode="faithful"), intervals={"b_x": (0.0, 10.0)})
     assert 0.0 <= model.to_dict(res.params)["b_x"] <= 10.0
     with pytest.raises(ValueError, match="unknown parameter"):
         jaxcal.calibrate(y, 1000.0, method="thinshell", intervals={"bx": (0, 1)})
@@ -253,14 +267,14 @@ def test_paper_protocol_meets_the_coverage_rule():
 def test_step_limit_is_reported_as_unconverged(method):
     far = model.Params(0.0, 0.0, 0.0, np.ones(3) * 1.3, np.array([80.0, -60.0, 40.0]))
     with pytest.warns(RuntimeWarning, match="step limit"):
-        res = jaxcal.calibrate(_acc(), 1000.0, method=method, init=far, settings=Settings(max_steps=2))
+        res = jaxcal.calibrate(_acc(), 1000.0, method=dataclasses.replace(ENGINES[method], max_steps=2), init=far)
     assert not res.converged
     assert "step limit" in res.reason
 
 
 def test_thinshell_too_few_rounds_is_unconverged():
     with pytest.warns(RuntimeWarning, match="not converged"):
-        res = jaxcal.calibrate(_acc(), 1000.0, method="thinshell", settings=Settings(rounds=1, sweeps=1, faithful_sweeps=2))
+        res = jaxcal.calibrate(_acc(), 1000.0, method=ThinShell(rounds=1, sweeps=1, faithful_sweeps=2))
     assert not res.converged and "sigma still falling" in res.reason
 
 
@@ -339,6 +353,6 @@ def test_step_limit_at_the_optimum_passes_the_gradient_test(method):
     stopped away from it is not (test_step_limit_is_reported_as_unconverged)."""
     y = _acc()
     best = jaxcal.calibrate(y, 1000.0, method="gn")
-    res = jaxcal.calibrate(y, 1000.0, method=method, init=best.params, settings=Settings(max_steps=1))
+    res = jaxcal.calibrate(y, 1000.0, method=dataclasses.replace(ENGINES[method], max_steps=1), init=best.params)
     assert res.converged, res.reason
     assert res.sigma_after == pytest.approx(best.sigma_after, rel=1e-9)

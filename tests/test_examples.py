@@ -9,6 +9,7 @@ import subprocess
 import sys
 
 import pytest
+from conftest import HANG_GUARD_S
 
 EXAMPLES = pathlib.Path(__file__).resolve().parent.parent / "examples"
 
@@ -33,7 +34,7 @@ def test_example_runs(name, tmp_path):
     assert script.exists(), f"examples/{name} is missing (it shows {EXPECTED[name]})"
     env = {**os.environ, "MPLBACKEND": "Agg"}
     proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300, env=env)
+                          timeout=HANG_GUARD_S, env=env)
     assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     assert proc.stdout.strip(), f"{name} printed nothing"
 
@@ -42,7 +43,7 @@ def test_calibrate_file_writes_a_loadable_calibration(tmp_path):
     import jaxcal
 
     proc = subprocess.run([sys.executable, str(EXAMPLES / "calibrate_file.py"), "--out", "m.json"], cwd=tmp_path,
-                          capture_output=True, text=True, timeout=300)
+                          capture_output=True, text=True, timeout=HANG_GUARD_S)
     assert proc.returncode == 0, proc.stderr
     rec = jaxcal.load_calibration(tmp_path / "m.json")
     assert rec["sensor"] == "mag" and rec["units"] == "mG" and rec["n_positions"] == 21 and rec["converged"]
@@ -52,7 +53,7 @@ def test_batch_units_input_file_gives_jaxcal_batch_the_same_results(tmp_path, ru
     """`--input-out` writes the run as the one-CSV-with-a-unit-column input of `jaxcal batch`
     (the README's batch example); the CLI on it gives the example's own results."""
     proc = subprocess.run([sys.executable, str(EXAMPLES / "batch_units.py"), "--units", "12", "--input-out", "line.csv",
-                           "--out", "example.csv"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+                           "--out", "example.csv"], cwd=tmp_path, capture_output=True, text=True, timeout=HANG_GUARD_S)
     assert proc.returncode == 0, proc.stderr
     code, _, stderr = run_cli("batch", tmp_path / "line.csv", "--sensor", "mag", "--reference", "481.25",
                               "--max-rmse", "0.5", "--out", tmp_path / "cli.csv")

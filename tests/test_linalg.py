@@ -1,5 +1,5 @@
 """The written-out small linear algebra (`jaxcal.core._linalg`) and the compressed least-squares
-problem of the solvers (`solvers.Problem`), against numpy/LAPACK and the full residuals."""
+problem of the engines (`problem.Problem`), against numpy/LAPACK and the full residuals."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,9 @@ import pytest
 
 from jaxcal.core import _linalg as la
 from jaxcal.core import diagnostics as dg
-from jaxcal.core import model, solvers
+from jaxcal.core import model
+from jaxcal.core import problem as pb
+from jaxcal.core.engines import solve
 from jaxcal.sim import simulator
 
 
@@ -88,12 +90,12 @@ def test_quadric_reproduces_the_model_residuals():
 def test_compressed_residuals_have_the_full_sum_of_squares_normal_matrix_and_gradient(unit):
     y, _ = unit
     mask = jnp.ones(len(y), bool)
-    prob = solvers.compress(y, 1000.0, mask)
-    u = solvers._normalise(solvers.initial_vector(y, 1000.0) * (1 + 1e-3), 1000.0)
-    r_full = np.asarray(solvers.scaled_residuals(u, (y, 1000.0, mask)))
-    J_full = np.asarray(jax.jacfwd(solvers.scaled_residuals)(u, (y, 1000.0, mask)))
-    r = np.asarray(solvers.compressed_residuals(u, prob))
-    J = np.asarray(jax.jacfwd(solvers.compressed_residuals)(u, prob))
+    prob = pb.compress(y, 1000.0, mask)
+    u = pb.normalise(pb.initial_vector(y, 1000.0) * (1 + 1e-3), 1000.0)
+    r_full = np.asarray(pb.scaled_residuals(u, (y, 1000.0, mask)))
+    J_full = np.asarray(jax.jacfwd(pb.scaled_residuals)(u, (y, 1000.0, mask)))
+    r = np.asarray(pb.compressed_residuals(u, prob))
+    J = np.asarray(jax.jacfwd(pb.compressed_residuals)(u, prob))
     assert r.shape == (10,) and J.shape == (10, 9)
     assert r @ r == pytest.approx(r_full @ r_full, rel=1e-9)
     np.testing.assert_allclose(J.T @ J, J_full.T @ J_full, rtol=1e-9, atol=1e-12 * np.abs(J_full.T @ J_full).max())
@@ -106,8 +108,8 @@ def test_masked_rows_do_not_enter_the_compressed_problem(unit):
     mask[[2, 5, 7]] = False
     yy = np.asarray(y).copy()
     yy[[2, 5, 7]] = np.nan
-    a = solvers.compress(jnp.asarray(yy), 1000.0, jnp.asarray(mask))
-    b = solvers.compress(y[mask], 1000.0)
+    a = pb.compress(jnp.asarray(yy), 1000.0, jnp.asarray(mask))
+    b = pb.compress(y[mask], 1000.0)
     np.testing.assert_allclose(np.asarray(a.L), np.asarray(b.L), rtol=1e-12, atol=1e-12)
 
 
@@ -119,9 +121,9 @@ def test_exact_data_are_fitted_exactly_and_converge_at_once():
     truth = simulator.random_unit("acc", rng)
     dirs = rng.normal(size=(36, 3))
     y = np.asarray(model.invert(truth, 1000.0 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)))
-    v = np.asarray(solvers.solve(jnp.asarray(y), 1000.0, method="ellipsoid").vector)
+    v = np.asarray(solve("ellipsoid", jnp.asarray(y), 1000.0).vector)
     np.testing.assert_allclose(v, np.asarray(model.to_vector(truth)), rtol=1e-9, atol=1e-9)
-    sol = solvers.solve(jnp.asarray(y), 1000.0, method="lm")
+    sol = solve("lm", jnp.asarray(y), 1000.0)
     assert int(sol.status) == 0 and int(sol.iterations) <= 3
     np.testing.assert_allclose(np.asarray(sol.vector), np.asarray(model.to_vector(truth)), rtol=1e-9, atol=1e-9)
 
@@ -134,7 +136,7 @@ def test_planarity_and_crb_without_lapack_match_numpy(unit):
     flat = np.asarray(y).copy()
     flat[:, 2] = 5.0
     assert float(dg.planarity(jnp.asarray(flat))) < 1e-6
-    v = solvers.solve(y, 1000.0).vector
+    v = solve("lm", y, 1000.0).vector
     full = np.sqrt(np.diag(np.linalg.inv(np.asarray(dg.crb_information(v, y, 1000.0, 0.9)))))
     np.testing.assert_allclose(np.asarray(dg.crb_sd(v, y, 1000.0, 0.9)), full, rtol=1e-9)
     J = np.asarray(jax.jacfwd(lambda w: model.residuals(model.from_vector(w), y, 1000.0))(v))
@@ -147,14 +149,12 @@ def test_planarity_and_crb_without_lapack_match_numpy(unit):
 def test_masked_nan_rows_change_neither_the_sphere_fit_nor_the_solve(unit):
     """Masked rows may hold NaN: the sphere fit (the Thin-Shell intervals, the LM's second
     start candidate) used to read them and return NaN."""
-    from jaxcal.core import thinshell
-
     y, _ = unit
     yy = jnp.concatenate([y, jnp.full((4, 3), jnp.nan)])
     mask = jnp.arange(len(yy)) < len(y)
-    for a, b in zip(thinshell.sphere_fit(yy, mask), thinshell.sphere_fit(y)):
+    for a, b in zip(pb.sphere_fit(yy, mask), pb.sphere_fit(y)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12)
     for method in ("lm", "ellipsoid"):
-        a = np.asarray(solvers.solve(yy, 1000.0, mask, method=method).vector)
-        b = np.asarray(solvers.solve(y, 1000.0, method=method).vector)
+        a = np.asarray(solve(method, yy, 1000.0, mask=mask).vector)
+        b = np.asarray(solve(method, y, 1000.0).vector)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10)

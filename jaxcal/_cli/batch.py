@@ -25,14 +25,14 @@ def add_arguments(p):
 
     from ..core.diagnostics import CONDITION_LIMIT, MIN_PER_QUADRANT
     from ..apps.igrf import UNIT_CHOICES, add_place_arguments
-    from ..core.solvers import METHODS
+    from ..core.engines import ENGINES
 
     p.formatter_class = argparse.RawDescriptionHelpFormatter  # keep the column list on its lines
     p.add_argument("input", metavar="INPUT", help="CSV with a unit column, a directory of per-unit CSVs, or an NPZ file")
     p.add_argument("--sensor", choices=("acc", "mag"), help="which columns (or NPZ array) to use")
     p.add_argument("--reference", required=True, metavar="VALUE",
                    help="the known magnitude |y| in the data's units (e.g. 1000 for mg), or igrf (see --lat ...)")
-    p.add_argument("--method", default="lm", choices=METHODS)
+    p.add_argument("--method", default="lm", choices=list(ENGINES))
     p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
     p.add_argument("--out", required=True, metavar="results.csv", help="the results CSV (one row per unit)")
     p.add_argument("--json-dir", metavar="DIR", help="write one calibration JSON per fitted unit into DIR")
@@ -114,8 +114,7 @@ def run(args):
     from .._config import use_cpu_cores
     from ..apps.batch import QA, calibrate_batch, read_batch
     from ..files.io import save_json, write_csv
-    from ..core.solvers import Settings
-    from .calibrate import parse_reference
+    from .calibrate import engine_from_args, parse_reference
 
     use_cpu_cores()  # one CPU device per core, before JAX's first computation (see jaxcal.apps.batch)
     _check_options(args)
@@ -128,8 +127,7 @@ def run(args):
             max_sf_deviation=args.max_sf_deviation, max_bias=args.max_bias)
     client = _connect(args.dask) if args.dask else None
     try:
-        res = calibrate_batch(inp.positions, ref, mask=inp.mask, unit=inp.unit, method=args.method,
-                              thinshell_mode=args.thinshell_mode, settings=Settings(max_steps=args.max_steps),
+        res = calibrate_batch(inp.positions, ref, mask=inp.mask, unit=inp.unit, method=engine_from_args(args),
                               noise_sd=args.noise_sd, drop_invalid=args.drop_invalid, qa=qa,
                               chunk_size=args.chunk_size, client=client, progress=args.progress)
     finally:

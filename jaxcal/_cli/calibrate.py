@@ -6,14 +6,14 @@ the solve did not converge (the JSON is still written, with converged false)."""
 
 
 def add_arguments(p):
-    from ..core.solvers import METHODS
+    from ..core.engines import ENGINES
 
     p.add_argument("file", metavar="FILE.csv")
     p.add_argument("--sensor", choices=("acc", "mag"), help="which columns to use (not needed for an x,y,z file)")
     p.add_argument("--reference", required=True, metavar="VALUE",
                    help="the known magnitude |y| in the data's units (e.g. 1000 for mg, the local field in mG), "
                         "or igrf: the IGRF |F| at --lat/--lon/--alt-km/--date")
-    p.add_argument("--method", default="lm", choices=METHODS)
+    p.add_argument("--method", default="lm", choices=list(ENGINES))
     p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
     p.add_argument("--noise-sd", type=float, default=None, metavar="SD",
                    help="per-axis noise sd of one position's reading, for the Cramer-Rao bound (default: from the residuals)")
@@ -25,6 +25,24 @@ def add_arguments(p):
     add_place_arguments(p, "reference (--reference igrf)")
     p.add_argument("--field-units", choices=UNIT_CHOICES, default=None,
                    help="units of an x,y,z file's readings for --reference igrf (mag_* columns are mG)")
+
+
+def engine_from_args(args):
+    """The engine of `--method`, `--thinshell-mode` and `--max-steps` (the registry's
+    default engine with those settings)."""
+    import dataclasses
+
+    from ..core.engines import ENGINES, ThinShell
+    from ..errors import InputError
+
+    engine = ENGINES[args.method]
+    if isinstance(engine, ThinShell):
+        return dataclasses.replace(engine, mode=args.thinshell_mode)
+    if args.thinshell_mode != "default":
+        raise InputError(f"--thinshell-mode {args.thinshell_mode} is a setting of --method thinshell, not {args.method}")
+    if hasattr(engine, "max_steps"):
+        engine = dataclasses.replace(engine, max_steps=args.max_steps)
+    return engine
 
 
 def parse_reference(args, units):
@@ -64,7 +82,6 @@ def run(args):
     from ..apps.calibration import calibrate
     from ..errors import InputError
     from ..files.io import read_positions, save_json
-    from ..core.solvers import Settings
 
     pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid)
     if pos.dropped:
@@ -74,12 +91,11 @@ def run(args):
         raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = calibrate(pos.xyz, ref, method=args.method, thinshell_mode=args.thinshell_mode, noise_sd=args.noise_sd,
-                        settings=Settings(max_steps=args.max_steps))
+        res = calibrate(pos.xyz, ref, method=engine_from_args(args), noise_sd=args.noise_sd)
     for w in caught:
         print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
     u = pos.units or "units"
-    label = f"{args.method}" + (f" ({args.thinshell_mode})" if args.method == "thinshell" else "")
+    label = engine_from_args(args).label
     state = "converged" if res.converged else "NOT CONVERGED"
     print(f"{pos.path}: {res.n_positions} positions, sensor {pos.sensor or '-'}, reference {ref:g} {u}")
     print(f"method {label}: {state} ({res.reason}), {res.iterations} iterations"

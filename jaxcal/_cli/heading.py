@@ -92,8 +92,27 @@ def run(args):
         ids = ids.astype(np.int64)  # position 3 comes back as 3, not 3.0 (ids are read as floats)
     cols = {"position": ids} if ids is not None else {}
     cols.update({"pitch_deg": pitch, "roll_deg": roll, "heading_deg": psi})
-    from ..apps.posterior import heading_columns
 
     cols.update(heading_columns(args, *raw, declination_deg=decl))  # {} without --*-posterior
     write_csv(args.out or sys.stdout, cols)
     return 0
+
+
+def heading_columns(args, acc, mag, declination_deg: float | None = None) -> dict:
+    """The extra columns of `jaxcal heading --acc-posterior A.npz --mag-posterior M.npz`
+    for the raw readings `acc`, `mag` ({} when neither option is given). `declination_deg`:
+    the one the heading column used (default `args.declination` or 0)."""
+    from ..apps.posterior import heading_uncertainty, load_samples
+    from ..errors import InputError
+
+    a, m = getattr(args, "acc_posterior", None), getattr(args, "mag_posterior", None)
+    if not a and not m:
+        return {}
+    if not (a and m):
+        raise InputError("give both --acc-posterior A.npz and --mag-posterior M.npz for the heading uncertainty")
+    axes = getattr(args, "axes", None)
+    conv = getattr(args, "convention", "ned") if axes is None else "ned"
+    if declination_deg is None:
+        declination_deg = getattr(args, "declination", None) or 0.0
+    return heading_uncertainty(acc, mag, load_samples(a, "acc")["samples"], load_samples(m, "mag")["samples"],
+                               axes=axes, convention=conv, declination_deg=declination_deg)

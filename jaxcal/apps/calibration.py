@@ -3,9 +3,12 @@
     result = jaxcal.calibrate(positions, reference, method="lm")
 
 `positions` is an (m, 3) array in any units, `reference` the known magnitude |y| in the same
-units (1000 for an accelerometer in mg; the local field for a magnetometer). The engines are
-in `jaxcal.core.solvers` (pure, jitted); this module validates on the host, calls one of them and
-adds σ/RMSE before and after, diagnostics and the Cramér–Rao bound.
+units (1000 for an accelerometer in mg; the local field for a magnetometer). `method` is a
+name of the registry (`jaxcal.core.engines.ENGINES`) or an engine object
+(`jaxcal.engines.ThinShell(mode="faithful")`, `Optimistix(optx.BFGS(...))`). This module
+checks the input once on the host (`jaxcal.apps.checks`), runs the engine and the summary
+as one jitted program, and adds σ/RMSE before and after, diagnostics and the Cramér–Rao
+bound.
 """
 
 from __future__ import annotations
@@ -19,25 +22,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..core import diagnostics as dg
-from ..core import model
-from ..files.io import calibration_record
 from .. import _aot
-from ..core.solvers import METHODS, STATUS, Settings, Solved, compress, solve
-
-_REASONS = {
-    "converged": "converged",
-    "max_steps": "not converged: the step limit was reached",
-    "singular": "not converged: a singular linear system (parameters not determined by the data)",
-    "diverged": "not converged: the solver diverged",
-    "nonfinite": "not converged: non-finite values (NaN or inf) during the solve",
-    "other": "not converged",
-}
-_THINSHELL_REASONS = {
-    ("faithful", "converged"): "intervals closed (faithful search: not in general the least-squares optimum)",
-    ("faithful", "max_steps"): "not converged: intervals still open after the sweeps",
-    ("default", "max_steps"): "not converged: not at a least-squares optimum after the last round (sigma still falling, or the gradient test fails); add rounds",
-}
+from ..core import diagnostics as dg
+from ..core import engines, model
+from ..core import problem as pb
+from ..core import status as st
+from ..core.engines import Solved, ThinShell
+from ..files.io import calibration_record
+from . import checks
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,60 +82,60 @@ def _intervals_from_dict(intervals, lo, hi):
     return jnp.asarray(lo), jnp.asarray(hi)
 
 
-def calibrate(positions, reference, *, method: str = "lm", thinshell_mode: str = "default",
-              init: model.Params | None = None, intervals: dict | None = None, noise_sd: float | None = None,
-              settings: Settings | None = None, warn: bool = True) -> Calibration:
+def calibrate(positions, reference, *, method="lm", init: model.Params | None = None,
+              intervals: dict | None = None, noise_sd: float | None = None, warn: bool = True) -> Calibration:
     """Fit the nine-parameter SEM to static positions.
 
     **Arguments:**
     - `positions`: (m, 3) raw readings, any units; `reference`: |y| in the same units.
-    - `method`: one of `lm` (default), `gn`, `dogleg`, `bfgs`, `thinshell`, `ellipsoid`.
-    - `thinshell_mode`: `default` (re-opened intervals; reaches the least-squares optimum) or
-      `faithful` (the paper's search as printed).
-    - `init`: start of the iterative methods (default: the ellipsoid fit).
+    - `method`: a name of `jaxcal.core.engines.ENGINES` (`lm`, the default, `gn`, `dogleg`,
+      `bfgs`, `thinshell`, `ellipsoid`) or an engine object, which owns its settings
+      (`ThinShell(mode="faithful")`, `LM(max_steps=50)`, `Optimistix(any optimistix solver)`).
+    - `init`: start of the iterative engines (default: the ellipsoid fit).
     - `intervals`: Thin-Shell intervals to override, {`"b_x"`: (lo, hi), ...}, JSON keys
       and units (angles in degrees).
     - `noise_sd`: per-axis reading noise sd of one position (input units) for the CRB;
       default: estimated from the residuals.
-    - `settings`: `solvers.Settings` (tolerances, step limit, Thin-Shell schedule).
 
     **Returns:** a `Calibration`. Data that cannot determine the parameters raise
     `InputError`; an unconverged solve is returned with `converged=False` and a reason (and
     a `RuntimeWarning`).
     """
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    y = dg.check_inputs(positions, reference)
+    engine = engines.get(method)
+    y = checks.check_inputs(positions, reference)
     reference = float(reference)
-    settings = settings or Settings()
-    settings = dataclasses.replace(settings, thinshell_mode=thinshell_mode)
     lo = hi = None
-    if method == "thinshell" and intervals:
-        from ..core.thinshell import initial_intervals
+    if intervals:
+        if not isinstance(engine, ThinShell):
+            raise ValueError(f"intervals are Thin-Shell's; {engine.label} takes none (use method='thinshell')")
+        from ..core.engines.thinshell import initial_intervals
 
         lo, hi = _intervals_from_dict(intervals, *initial_intervals(jnp.asarray(y), reference))
-    if noise_sd is not None and not (noise_sd > 0 and math.isfinite(noise_sd)):
-        raise ValueError(f"noise_sd must be a positive number, got {noise_sd}")
+    noise_sd = checks.check_noise_sd(noise_sd)
     init_v = None if init is None else np.asarray(model.to_vector(init))
-    out, sm = _fit(y, reference, jnp.nan if noise_sd is None else float(noise_sd), init_v, lo, hi, method, settings)
+    return fit_checked(y, reference, engine, noise_sd=noise_sd, init=init_v, intervals=(lo, hi), warn=warn)
+
+
+def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, intervals=(None, None),
+                warn: bool = True) -> Calibration:
+    """`calibrate` on input already checked by the caller (`checks.check_inputs`, a float
+    reference, `checks.check_noise_sd`): the posterior calls this, so that one call checks once."""
+    lo, hi = intervals
+    out, sm = _fit(y, reference, jnp.nan if noise_sd is None else float(noise_sd), init, lo, hi, engine)
     v = np.asarray(out.vector)
-    status = STATUS[int(out.status)]
-    if method == "thinshell":
-        reason = _THINSHELL_REASONS.get((thinshell_mode, status), _REASONS[status])
-    else:
-        reason = _REASONS[status]
-    converged = status == "converged"
+    reason = engine.reason(out.status)
+    converged = st.name(out.status) == "converged"
     noise = float(sm["noise_sd"])
     crb = crb_dict(sm["crb_sd"])
-    diagnostics = report(method, reason, converged, v, sm["coverage_before"], sm["coverage_after"],
+    diagnostics = report(engine.label, reason, converged, v, sm["coverage_before"], sm["coverage_after"],
                          sm["condition_number"], sm["planarity"])
     notes = diagnostics["warnings"]
     if warn:
         for n in notes:
-            warnings.warn(n, RuntimeWarning, stacklevel=2)
+            warnings.warn(n, RuntimeWarning, stacklevel=3)
     f = lambda k: float(sm[k])
     return Calibration(
-        params=model.from_vector(v), method=method, converged=converged, reason=reason, iterations=int(out.iterations),
+        params=model.from_vector(v), method=engine.name, converged=converged, reason=reason, iterations=int(out.iterations),
         evaluations=None if int(out.evaluations) < 0 else int(out.evaluations),
         sigma_before=f("sigma_before"), sigma_after=f("sigma_after"),
         rmse_before=f("rmse_before"), rmse_after=f("rmse_after"),
@@ -165,7 +157,7 @@ def report(method, reason, converged, vector, coverage_before, coverage_after, c
     poor conditioning, not converged), from one fit's numbers (shared with the batch)."""
     finite = bool(np.all(np.isfinite(np.asarray(vector))))
     cond = float(condition_number)
-    ok_after, txt_after = dg.coverage_report(coverage_after if finite else coverage_before)
+    ok_after, txt_after = checks.coverage_report(coverage_after if finite else coverage_before)
     notes = []
     if not ok_after:
         notes.append(f"weak coverage: fewer than {dg.MIN_PER_QUADRANT} positions in some quadrant per axis "
@@ -186,7 +178,7 @@ def report(method, reason, converged, vector, coverage_before, coverage_after, c
 
 
 @functools.lru_cache(maxsize=None)
-def _core(method, settings, has_init, has_intervals):
+def _core(engine, has_init, has_intervals):
     """solve + summary as one jitted program (one trace, one compile), returning a flat
     tuple of arrays (what `_aot` can export)."""
 
@@ -194,18 +186,19 @@ def _core(method, settings, has_init, has_intervals):
         it = iter(extra)
         i = next(it) if has_init else None
         lo, hi = (next(it), next(it)) if has_intervals else (None, None)
-        problem = compress(y, reference)  # shared by the solve and the summary
-        out = solve(y, reference, None, i, lo, hi, problem, method=method, settings=settings)
+        problem = pb.compress(y, reference)  # shared by the solve and the summary
+        out = engines.solve(engine, y, reference, init=i, problem=problem,
+                            intervals=None if lo is None else (lo, hi))
         sm = dg.summary(out.vector, y, reference, None, noise_sd, problem)
         return tuple(out) + tuple(sm[k] for k in dg.SUMMARY_KEYS)
 
     return jax.jit(core)
 
 
-def _fit(y, reference, noise_sd, init, lo, hi, method, settings):
+def _fit(y, reference, noise_sd, init, lo, hi, engine):
     """Run `_core`, through the CLI's export cache (`_aot`) when that is active. Returns
     (Solved, summary dict of numpy arrays)."""
-    static = (method, settings, init is not None, lo is not None)
+    static = (engine, init is not None, lo is not None)
     extra = tuple(a for a in (init, lo, hi) if a is not None)
     args = (jnp.asarray(y), jnp.asarray(reference, dtype=float), jnp.asarray(noise_sd, dtype=float)) + extra
     leaves = [np.asarray(x) for x in _aot.call("calibrate", _core(*static), args, static=static)]

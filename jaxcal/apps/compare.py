@@ -1,7 +1,9 @@
 """Comparing optimizer strategies: a Monte-Carlo over simulated units.
 
 For each problem (the Table I preset and random units from data-sheet tolerances, MAG with
-21 and ACC with 36 paper positions) and each method, over `units` simulated units:
+21 and ACC with 36 paper positions) and each strategy — every engine of the registry, the
+faithful Thin-Shell search, or any engine object you bring (`Optimistix(optx.BFGS(...))`)
+— over `units` simulated units:
 
 * parameter RMSE / CRB sd — per parameter, the RMSE of the estimates about the truth
   divided by the RMS of the per-unit Cramér–Rao sd (evaluated at the truth with the true
@@ -27,7 +29,9 @@ import numpy as np
 from ..core import diagnostics as dg
 from ..core import model
 from ..sim.simulator import simulate
-from ..core.solvers import METHODS, STATUS, Settings, solve
+from ..core import engines
+from ..core import status as st
+from ..core.engines import ENGINES, ThinShell
 
 PROBLEMS = {
     "table1-mag": dict(preset="adis16405-table1", sensor="mag"),
@@ -35,16 +39,17 @@ PROBLEMS = {
     "random-mag": dict(preset="adis16405-random", sensor="mag"),
     "random-acc": dict(preset="adis16405-random", sensor="acc"),
 }
-#: Strategies compared: every method, and Thin-Shell in both modes.
-STRATEGIES = tuple(m for m in METHODS if m != "thinshell") + ("thinshell", "thinshell-faithful")
+#: Strategies compared by default: every registered engine, and Thin-Shell's faithful mode.
+STRATEGIES = {**ENGINES, "thinshell-faithful": ThinShell(mode="faithful")}
 
 
-def strategy_settings(name: str) -> tuple[str, Settings]:
-    if name == "thinshell-faithful":
-        return "thinshell", Settings(thinshell_mode="faithful")
-    if name not in METHODS:
-        raise ValueError(f"unknown method {name!r}; choose from {', '.join(STRATEGIES)}")
-    return name, Settings()
+def strategy_engine(strategy):
+    """(row name, engine) of a strategy: a name of `STRATEGIES` or an engine object."""
+    if isinstance(strategy, engines.AbstractEngine):
+        return strategy.label, strategy
+    if strategy not in STRATEGIES:
+        raise ValueError(f"unknown method {strategy!r}; choose from {', '.join(STRATEGIES)}, or pass an engine object")
+    return strategy, STRATEGIES[strategy]
 
 
 @dataclasses.dataclass
@@ -71,24 +76,25 @@ def make_problem(name: str, units: int, seed: int = 0) -> Problem:
     return Problem(name, y, ref, truth, crb)
 
 
-def _batched(method, settings):
-    return jax.jit(jax.vmap(lambda y, r: solve(y, r, method=method, settings=settings), in_axes=(0, None)))
+def _batched(engine):
+    return jax.jit(jax.vmap(lambda y, r: engines.solve(engine, y, r), in_axes=(0, None)))
 
 
-def run_strategy(problem: Problem, strategy: str, timing_units: int = 20) -> dict:
-    """Fit every unit of `problem` with `strategy`; returns the per-unit arrays and timing."""
-    method, settings = strategy_settings(strategy)
-    out = _batched(method, settings)(jnp.asarray(problem.y), problem.reference)
+def run_strategy(problem: Problem, strategy, timing_units: int = 20) -> dict:
+    """Fit every unit of `problem` with `strategy` (a name or an engine); returns the
+    per-unit arrays and timing."""
+    _, engine = strategy_engine(strategy)
+    out = _batched(engine)(jnp.asarray(problem.y), problem.reference)
     v = np.asarray(out.vector)
     sig = np.asarray(jax.vmap(lambda vv, yy: model.sigma(model.from_vector(vv), yy, problem.reference))(
         jnp.asarray(v), jnp.asarray(problem.y)))
     # Warm per-unit time: single calls, after one call to compile.
     n_t = min(timing_units, len(problem.y))
-    jax.block_until_ready(solve(problem.y[0], problem.reference, method=method, settings=settings))
+    jax.block_until_ready(engines.solve(engine, problem.y[0], problem.reference))
     times = []
     for i in range(n_t):
         t0 = time.perf_counter()
-        jax.block_until_ready(solve(problem.y[i], problem.reference, method=method, settings=settings))
+        jax.block_until_ready(engines.solve(engine, problem.y[i], problem.reference))
         times.append(time.perf_counter() - t0)
     return {
         "vector": v, "sigma": sig, "status": np.asarray(out.status), "iterations": np.asarray(out.iterations),
@@ -102,7 +108,7 @@ def summarise(problem: Problem, runs: dict[str, dict]) -> list[dict]:
     best = np.nanmin(np.where(np.isfinite(sig), sig, np.nan), axis=0)
     rows = []
     for name, r in runs.items():
-        ok = (r["status"] == STATUS.index("converged")) & np.all(np.isfinite(r["vector"]), axis=1)
+        ok = (r["status"] == st.NAMES.index("converged")) & np.all(np.isfinite(r["vector"]), axis=1)
         err = r["vector"] - problem.truth
         good = np.all(np.isfinite(r["vector"]), axis=1)
         rmse = np.sqrt(np.mean(err[good] ** 2, axis=0))
@@ -125,7 +131,7 @@ def compare(units: int = 100, seed: int = 0, strategies=STRATEGIES, problems=tup
     rows = []
     for pname in problems:
         prob = make_problem(pname, units, seed)
-        runs = {s: run_strategy(prob, s, timing_units) for s in strategies}
+        runs = {strategy_engine(s)[0]: run_strategy(prob, s, timing_units) for s in strategies}
         for name, fn in (extra or {}).items():
             runs[name] = fn(prob)
         rows += summarise(prob, runs)

@@ -1,7 +1,6 @@
 """Diagnostics of a calibration problem: can the data determine the nine parameters, how
 well, and how good the coverage is. The pure functions vmap over units (the batch engine
-uses them); `check_inputs` is the host-side gate that refuses hopeless data with an
-`InputError` that says what to do.
+uses them). The host-side gate that refuses hopeless data is `jaxcal.apps.checks`.
 """
 
 from __future__ import annotations
@@ -13,8 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _linalg, model
-from ..errors import InputError
-from ..core.model import MIN_POSITIONS
+from . import problem as pb
 from .model import PARAM_KEYS
 
 #: The paper's coverage rule: at least this many positions per quadrant per axis.
@@ -77,12 +75,10 @@ def planarity(y, mask=None):
 def condition_number(vector, y, reference, mask=None, problem=None):
     """Condition number of the Jacobian of the residuals (normalised parameters: angles,
     scale factors, bias/|y|; residuals / |y|²) at `vector`. Computed on the compressed
-    residuals (`solvers.Problem`: the same singular values) without LAPACK
+    residuals (`problem.Problem`: the same singular values) without LAPACK
     (`_linalg.condition_number`: within 3e-4 of an SVD on calibration Jacobians)."""
-    from .solvers import _normalise, compress, compressed_residuals
-
-    problem = compress(y, reference, mask) if problem is None else problem
-    J = jax.jacfwd(compressed_residuals)(_normalise(vector, reference), problem)
+    problem = pb.compress(y, reference, mask) if problem is None else problem
+    J = jax.jacfwd(pb.compressed_residuals)(pb.normalise(vector, reference), problem)
     return _linalg.condition_number(J)
 
 
@@ -111,12 +107,10 @@ def crb_information(vector, y, reference, noise_sd, mask=None, problem=None):
     Computed through `model.quadric` (r_i = |y|² φ(x_i)·q(θ)): the sum is
     |y|⁴ Q'ᵀ (Σ_i φ_i φ_iᵀ / var_i) Q' with Q' = ∂q/∂θ, a 10 × 9 Jacobian, instead of
     one gradient per position."""
-    from .solvers import compress, quadric_rows
-
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
-    problem = compress(y, reference, ok) if problem is None else problem
+    problem = pb.compress(y, reference, ok) if problem is None else problem
     sd = noise_sd * residual_sd_factor(vector, y)
-    Fw = jnp.where(ok[:, None], quadric_rows(y, ok, problem.centre, problem.scale) / sd[:, None], 0.0)
+    Fw = jnp.where(ok[:, None], pb.quadric_rows(y, ok, problem.centre, problem.scale) / sd[:, None], 0.0)
     Q = jax.jacfwd(lambda v: model.quadric(model.from_vector(v), reference, problem.centre, problem.scale))(vector)
     return jnp.asarray(reference) ** 4 * (Q.T @ _linalg.gram(Fw) @ Q)
 
@@ -145,62 +139,6 @@ def sd_to_dict(sd) -> dict[str, float]:
 
 # --- host-side checks ------------------------------------------------------------------
 
-_KNOWN_MAGNITUDES = [
-    (1.0, "g (gravity in g)"), (9.80665, "m/s² (gravity)"), (1000.0, "mg (gravity)"),
-    (0.5, "gauss (Earth field 0.25–0.65 G)"), (500.0, "mG (Earth field 250–650 mG)"),
-    (50.0, "µT (Earth field 25–65 µT)"), (50000.0, "nT (Earth field 25 000–65 000 nT)"),
-    (1000.0 / 3.33, "raw ADIS16405 accelerometer codes (3.33 mg/LSB)"),
-]
-
-
-def guess_units(median_norm: float) -> str:
-    """What units a set of readings with this median magnitude looks like."""
-    best = min(_KNOWN_MAGNITUDES, key=lambda kv: abs(math.log(median_norm / kv[0])))
-    return best[1]
-
-
-def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS) -> np.ndarray:
-    """Refuse data that cannot determine the nine parameters; returns y as float (m, 3)."""
-    y = np.asarray(y, dtype=float)
-    if y.ndim != 2 or y.shape[1] != 3:
-        raise InputError(f"positions must be an (m, 3) array, got shape {y.shape}")
-    bad = np.flatnonzero(~np.all(np.isfinite(y), axis=1))
-    if bad.size:
-        raise InputError(f"position {bad[0]} is NaN or infinite ({bad.size} such); remove those rows")
-    try:
-        reference = float(reference)
-    except (TypeError, ValueError):
-        raise InputError(f"the reference must be a number, got {reference!r}") from None
-    if not math.isfinite(reference) or reference <= 0:
-        raise InputError(f"the reference magnitude must be a positive number, got {reference}")
-    if len(y) < min_positions:
-        raise InputError(f"{len(y)} positions: the nine-parameter model needs at least {min_positions} (the paper uses 21 to 36)")
-    med = float(np.median(np.linalg.norm(y, axis=1)))
-    if med == 0 or abs(med - reference) > REFERENCE_TOLERANCE * reference:
-        hint = f"; the data look like {guess_units(med)}" if med > 0 else ""
-        raise InputError(
-            f"median |y| of the data is {med:.6g} but the reference is {reference:.6g} "
-            f"(more than {REFERENCE_TOLERANCE:.0%} apart){hint}: give the reference in the data's units"
-        )
-    c = y - y.mean(axis=0)
-    sv = np.linalg.svd(c, compute_uv=False)  # numpy: the host check must not compile anything
-    pl = float(sv[-1] / sv[0])
-    if pl < PLANARITY_LIMIT:
-        raise InputError(
-            f"all positions lie on one plane or one cone (singular value ratio {pl:.2g}): the nine "
-            "parameters are not determined; add positions rotated about the other axes"
-        )
-    return y
-
-
-def coverage_report(counts) -> tuple[bool, str]:
-    """(meets the paper's rule, a one-line summary) for (3, 4) quadrant counts."""
-    counts = np.asarray(counts)
-    ok = bool((counts >= MIN_PER_QUADRANT).all())
-    txt = "; ".join(f"{a}: {'/'.join(str(int(c)) for c in row)}" for a, row in zip("xyz", counts))
-    return ok, txt
-
-
 #: The keys of `summary`, in a fixed order.
 SUMMARY_KEYS = ("sigma_before", "sigma_after", "rmse_before", "rmse_after", "residuals", "noise_sd_estimate",
                 "noise_sd", "crb_sd", "condition_number", "coverage_before", "coverage_after", "planarity")
@@ -212,15 +150,13 @@ def summary(vector, y, reference, mask=None, noise_sd=jnp.nan, problem=None):
     before (identity) and after, residuals, the noise estimate, the CRB sd (with `noise_sd`,
     or the estimate when it is NaN), the condition number, coverage before (raw minus the
     data centre) and after, and planarity. NaN where the fit is not finite. `problem`: the
-    solve's `solvers.Problem` of the same data, if at hand (saves recomputing it)."""
-    from .thinshell import data_centre_radius
-
+    solve's `problem.Problem` of the same data, if at hand (saves recomputing it)."""
     mask = jnp.ones(y.shape[0], bool) if mask is None else mask
     p = model.from_vector(vector)
     ident = model.Params.identity()
     est = noise_sd_estimate(vector, y, reference, mask)
     sd = jnp.where(jnp.isnan(noise_sd), est, noise_sd)
-    centre = data_centre_radius(y, mask)[0]
+    centre = pb.data_centre_radius(y, mask)[0]
     return {
         "sigma_before": model.sigma(ident, y, reference, mask),
         "sigma_after": model.sigma(p, y, reference, mask),

@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import importlib.resources
 import json
-import os
 import pathlib
 import time
 
@@ -421,13 +420,6 @@ def report(result: DemoResult) -> str:
         table2(result),
     ]
     return "\n".join(lines)
-
-
-def _fmt_path(p: pathlib.Path) -> str:
-    try:
-        return os.path.relpath(p)
-    except ValueError:
-        return str(p)
 
 
 __all__ = ["DATA_FILES", "FIGURES", "PAPER_RMSE", "PAPER_TABLE2", "DemoResult", "HeadingResult", "SensorResult",

@@ -44,6 +44,8 @@ median 7e-12 of the parameters, all but one within 1e-10 and that one at 1.3e-10
 `default` mode, after the finish, at most 2.2e-16.
 
 Everything is `lax` loops: jit-compiled, vmap-able over units, no Python loop over steps.
+The engine, `ThinShell(mode=...)`, owns the schedule; its program calls LAPACK (an SVD per
+round, in `principal_axes`), so the batch runs it on one CPU device.
 """
 
 from __future__ import annotations
@@ -54,7 +56,10 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import _linalg, model
+from .. import model
+from .. import problem as pb
+from .. import status as st
+from ._base import AbstractEngine, Solved
 
 # Initial interval half-widths relative to the data (see module docstring).
 ANGLE_HALF_WIDTH = math.radians(3.0)
@@ -67,38 +72,71 @@ FINISH_STEPS = 2
 FINISH_RTOL = 1e-9
 
 
-def data_centre_radius(y, mask=None):
-    """Per-axis centre ((max + min)/2) and half-range of the positions, ignoring masked rows."""
-    if mask is None:
-        mask = jnp.ones(y.shape[:-1], bool)
-    m = mask[..., None]
-    hi = jnp.max(jnp.where(m, y, -jnp.inf), axis=-2)
-    lo = jnp.min(jnp.where(m, y, jnp.inf), axis=-2)
-    return (hi + lo) / 2, (hi - lo) / 2
+MODES = ("default", "faithful")
 
 
-def sphere_fit(y, mask=None):
-    """Centre and radius of the sphere through the positions (linear least squares on
-    |y|² = 2 c·y + k). Unlike the mid-range it finds the centre of data that cover only a
-    cap of the sphere."""
-    w = jnp.ones(y.shape[0], y.dtype) if mask is None else mask.astype(y.dtype)
-    c0, half = data_centre_radius(y, mask)
-    s = jnp.mean(half)
-    x = jnp.where(w[:, None] > 0, (y - c0) / s, 0.0)  # centred and scaled; masked rows (maybe NaN) out
-    A = jnp.concatenate([2 * x, jnp.ones((y.shape[0], 1), y.dtype)], axis=1) * w[:, None]
-    # Normal equations of a well-conditioned 4-column problem (centred, scaled), written
-    # out (`_linalg`): no LAPACK call per unit under vmap.
-    sol = _linalg.spd_solve(_linalg.gram(A),
-                            jnp.sum(A * (jnp.sum(x * x, axis=1) * w)[:, None], axis=0))
-    c = sol[:3]
-    return c0 + s * c, s * jnp.sqrt(sol[3] + c @ c)
+class ThinShell(AbstractEngine):
+    """The paper's search on σ (eq. 7): `mode="faithful"` as printed (`faithful_sweeps`
+    sweeps, intervals only shrink), or `mode="default"` (the faithful sweeps, then `rounds`
+    re-opened rounds of `sweeps` sweeps along the principal axes, widths × `shrink` per
+    round, and the Gauss–Newton finish; held to the gradient test like every engine)."""
+
+    mode: str = "default"
+    rounds: int = 30
+    sweeps: int = 8
+    shrink: float = 0.8
+    faithful_sweeps: int = 60
+    uses_lapack = True
+    name = "thinshell"
+
+    def __check_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"ThinShell: unknown mode {self.mode!r}; choose default or faithful")
+        if not (0 < self.shrink < 1):
+            raise ValueError(f"ThinShell: shrink must be in (0, 1), got {self.shrink}")
+        for k in ("rounds", "sweeps", "faithful_sweeps"):
+            v = getattr(self, k)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"ThinShell: {k} must be a positive integer, got {v!r}")
+
+    @property
+    def label(self) -> str:
+        return f"thinshell ({self.mode})"
+
+    def run(self, y, problem, init, intervals) -> Solved:
+        reference, mask = problem.reference, problem.mask
+        lo0, hi0 = initial_intervals(y, reference, mask)
+        lo, hi = (lo0, hi0) if intervals is None else intervals
+        if self.mode == "faithful":
+            v, ok, ev = faithful(y, reference, lo, hi, mask, sweeps=self.faithful_sweeps)
+            it = self.faithful_sweeps
+        else:
+            v, ok, it, ev = search(y, reference, lo, hi, mask, rounds=self.rounds, sweeps=self.sweeps,
+                                   shrink=self.shrink, faithful_sweeps=self.faithful_sweeps)
+            # Held to the gradient test, as every engine here is: rounds whose widths ran
+            # out before the estimate arrived also stop lowering σ, and pass their own test.
+            ok = ok & (pb.gradient_cosine(pb.normalise(v, reference), problem) <= pb.GTOL)
+        status = st.Status.where(ok, st.Status.converged,
+                                 st.Status.where(jnp.all(jnp.isfinite(v)), st.Status.max_steps, st.Status.nonfinite))
+        return Solved(v, st.code(status), jnp.asarray(it), jnp.asarray(ev))
+
+    def reason(self, status) -> str:
+        name = st.name(status)
+        if self.mode == "faithful" and name == "converged":
+            return "intervals closed (faithful search: not in general the least-squares optimum)"
+        if self.mode == "faithful" and name == "max_steps":
+            return "not converged: intervals still open after the sweeps"
+        if name == "max_steps":
+            return ("not converged: not at a least-squares optimum after the last round (sigma still falling, or "
+                    "the gradient test fails); add rounds")
+        return st.message(status)
 
 
 def initial_intervals(y, reference, mask=None):
     """(lo, hi), each (9,) in model units (angles in radians), from the data alone: biases
     around the centre of the sphere fitted to the data ± a quarter of its radius, scale
     factors reference / radius ± 10 %, angles 0 ± 3°."""
-    centre, radius = sphere_fit(y, mask)
+    centre, radius = pb.sphere_fit(y, mask)
     sf0 = jnp.full(3, reference / radius)
     k = jnp.concatenate([jnp.zeros(3), sf0, centre])
     w = jnp.concatenate([jnp.full(3, ANGLE_HALF_WIDTH), SF_HALF_WIDTH * sf0, jnp.full(3, BIAS_HALF_WIDTH * radius)])
@@ -148,7 +186,7 @@ def principal_axes(k, y, reference, mask=None):
     of Σ r² by one; t (9,) the model's minimum along each row (k + tᵀD is the Gauss–Newton
     step). (SVD of the Jacobian with the biases in units of |y|, for conditioning; a
     direction the data do not determine is left out, i.e. zero.)"""
-    scale = jnp.concatenate([jnp.ones(6), jnp.full(3, reference)])
+    scale = pb.param_scale(reference)
     ok = jnp.ones(y.shape[0], bool) if mask is None else mask
 
     def r(u):
