@@ -510,3 +510,10 @@ def test_the_export_package_loads_no_jax():
     code = "import sys, jaxcal.files.export, jaxcal._cli.export; print('jax' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False", out.stderr
+
+
+def test_the_rotation_angle_is_precise_for_small_angles():
+    for deg in (1e-7, 1e-3, 0.36, 30.0):
+        assert _common.rotation_angle_deg(_rot(1, deg) @ np.eye(3)) == pytest.approx(deg, rel=1e-6)
+    r, p = _common.polar(np.diag([1.01, 0.99, 1.0]))
+    assert _common.rotation_angle_deg(r) < 1e-12 and np.allclose(p, np.diag([1.01, 0.99, 1.0]))

@@ -198,7 +198,9 @@ def polar(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def rotation_angle_deg(r: np.ndarray) -> float:
-    return math.degrees(math.acos(max(-1.0, min(1.0, (np.trace(r) - 1.0) / 2.0))))
+    """The angle of rotation R, from |R − I|_F = 2√2 sin(θ/2): unlike acos((tr R − 1)/2) it
+    keeps its precision for the small angles that matter here."""
+    return math.degrees(2.0 * math.asin(min(1.0, float(np.linalg.norm(r - np.eye(3))) / (2.0 * math.sqrt(2.0)))))
 
 
 def _attitudes(step_deg=15.0, max_tilt_deg=60.0):
