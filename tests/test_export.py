@@ -389,8 +389,13 @@ def test_unknown_units_are_refused_with_a_hint_to_pass_units(cal_file, run_cli, 
 
 
 def test_units_that_contradict_the_sensor_are_refused(cal_file):
-    with pytest.raises(InputError, match="magnetometer|mag"):
-        export(load(cal_file(MAG)), "ardupilot", units="mg")
+    with pytest.raises(InputError, match="mag"):
+        export(load(cal_file(MAG, sensor="mag", units=None)), "ardupilot", units="mg")
+
+
+def test_units_cannot_relabel_a_calibration_that_has_units(cal_file, run_cli):
+    code, out, err = run_cli("export", cal_file(MAG), "--format", "c", "--units", "uT")
+    assert code == 2 and "the calibration is in mG" in err and out == ""
 
 
 def test_c_keeps_unknown_units(cal_file):

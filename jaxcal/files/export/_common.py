@@ -174,6 +174,10 @@ def resolve(cal: Sensor, units: str | None = None, sensor: str | None = None, *,
     unknown ones with a message naming `--units`."""
     if units is not None and units not in UNITS:
         raise InputError(f"unknown units {units!r}; choose one of {', '.join(UNITS)}")
+    if units is not None and cal.units is not None and units != cal.units:
+        # --units names the units of a calibration that has none; relabelling would be wrong
+        raise InputError(f"the calibration is in {cal.units}; --units declares the units of a calibration "
+                         f"whose JSON has none (an x,y,z file) and cannot change them")
     u = units or cal.units
     s = sensor or cal.sensor or UNITS.get(u)
     if u is not None and u in UNITS and s is not None and UNITS[u] != s:

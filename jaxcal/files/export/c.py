@@ -3,8 +3,8 @@
 
     out = M · (raw − b),   M = T · SF  (jaxcal.core.model.matrix; lower-triangular)
 
-Exact (to float32 rounding). The numbers stay in the calibration's units unless `--units`
-converts them. A compass calibration gives both triads in the body frame:
+Exact (to float32 rounding). The numbers are in the calibration's units (`--units` names
+them for a calibration of an x,y,z file, which has none). A compass calibration gives both triads in the body frame:
 acc = B · M_a (a − b_a), mag = B · R · M_m (m − b_m) with R = `mag_to_acc`, B = `body`.
 """
 
