@@ -277,6 +277,29 @@ def test_the_reported_heading_error_bounds_the_firmware_heading(cal_file):
     assert np.abs(err).max() > 0.5 * reported
 
 
+def _random_attitude_vectors(inc, n=400, seed=3):
+    """Raw readings and true calibrated vectors (field, specific force) at random attitudes
+    within ±60° of level."""
+    from jaxcal.sim.simulator import rotation
+
+    rng = np.random.default_rng(seed)
+    c = rotation(rng.uniform(0, 360, n), rng.uniform(-60, 60, n), rng.uniform(-60, 60, n))  # body to NED
+    m_n = 481.25 * np.array([math.cos(math.radians(inc)), 0, math.sin(math.radians(inc))])
+    m = np.einsum("kji,j->ki", c, m_n)
+    f = np.einsum("kji,j->ki", c, np.array([0, 0, -1000.0]))
+    return m, f
+
+
+def test_the_reported_heading_error_of_an_accelerometer_bounds_the_firmware_heading(cal_file):
+    res = export(load(cal_file(ACC, sensor="acc", units="mg", reference=1000.0)), "ardupilot", inclination=65)
+    reported = float(re.search(r"heading up to ([0-9.]+) deg", res.losses[0].text).group(1))
+    m, f = _random_attitude_vectors(65.0)
+    raw = np.asarray(model.invert(model.from_dict(ACC), f))
+    fw = ardupilot_accel(mission_planner(res.text), raw * G / 1000.0)
+    err = (_heading(fw, m) - _heading(f, m) + 180) % 360 - 180
+    assert 0.5 * reported < np.abs(err).max() <= reported * 1.02 + 1e-4
+
+
 @pytest.mark.parametrize("fmt,apply", [("ardupilot", ardupilot_accel), ("px4", px4_acc_correct)])
 def test_accelerometers_without_cross_axis_terms_stay_within_the_reported_loss(cal_file, fmt, apply):
     res = export(load(cal_file(ACC, sensor="acc", units="mg", reference=1000.0)), fmt)
@@ -284,6 +307,8 @@ def test_accelerometers_without_cross_axis_terms_stay_within_the_reported_loss(c
     assert loss.what == "cross_axis"
     assert loss.value == pytest.approx(max(abs(math.radians(a)) for a in (-0.1899, 0.0249, -0.2157)), rel=0.01)
     tilt = float(re.search(r"worst-case tilt error ([0-9.]+) deg", loss.text).group(1))
+    heading = float(re.search(r"heading up to ([0-9.]+) deg \(inclination 65", loss.text).group(1))
+    assert heading > tilt  # a tilt error is amplified in the heading (≈ tan(I) when level)
     norm = float(re.search(r"off by up to ([0-9.e+-]+)", loss.text).group(1))
     parse = mission_planner if fmt == "ardupilot" else qgc
     raw = raw_readings(ACC, 1000.0)
@@ -422,6 +447,11 @@ def test_a_batch_csv_is_refused(run_cli, write_text):
     assert "batch results CSV" in _one_line_exit_2(run_cli, "export", p, "--format", "json")
 
 
+def test_a_positions_csv_is_refused(run_cli, write_text):
+    p = write_text("pos.csv", "x,y,z\n1,2,3\n")
+    assert "not a calibration" in _one_line_exit_2(run_cli, "export", p, "--format", "px4")
+
+
 def test_an_unknown_json_format_is_refused(run_cli, write_text):
     p = write_text("x.json", json.dumps({"format": "something.else"}))
     assert "something.else" in _one_line_exit_2(run_cli, "export", p, "--format", "c")
@@ -522,3 +552,13 @@ def test_the_rotation_angle_is_precise_for_small_angles():
         assert _common.rotation_angle_deg(_rot(1, deg) @ np.eye(3)) == pytest.approx(deg, rel=1e-6)
     r, p = _common.polar(np.diag([1.01, 0.99, 1.0]))
     assert _common.rotation_angle_deg(r) < 1e-12 and np.allclose(p, np.diag([1.01, 0.99, 1.0]))
+
+
+def test_a_compass_whose_accelerometer_has_no_units_is_refused_by_fusion(compass_file, tmp_path):
+    obj = json.loads(compass_file[0].read_text())
+    obj["acc"]["units"] = None
+    p = tmp_path / "c.json"
+    p.write_text(json.dumps(obj))
+    with pytest.raises(InputError, match="Fusion needs"):
+        export(load(p), "fusion")
+    assert export(load(p), "c").exact  # C keeps the calibration's units

@@ -306,7 +306,8 @@ def symmetric_part(cal: Sensor, inclination: float | None):
 def diagonal_part(cal: Sensor, inclination: float | None):
     """A firmware with per-axis scale factors only (ArduPilot's and PX4's accelerometer)
     gets D = diag(M) = SF: exact on x, and D (y_m − b) = D M⁻¹ y_p. Returns (D, losses)
-    with the largest cross-axis term and the worst-case tilt (vector angle) error."""
+    with the largest cross-axis term, the worst-case tilt (vector angle) error and the
+    heading error it costs at the inclination."""
     from ._result import Loss
 
     m = cal.matrix
@@ -321,8 +322,11 @@ def diagonal_part(cal: Sensor, inclination: float | None):
         i, j = np.unravel_index(np.argmax(cross), cross.shape)
         text = (f"no cross-axis terms: drops {'xyz'[i]}<-{'xyz'[j]} = {largest:.3g} ({math.degrees(largest):.4f} deg) "
                 f"and smaller; worst-case tilt error {tilt:.4f} deg, |vector| off by up to {norm:.2e}")
+        inc, source = inclination_of(cal, inclination)
         if cal.sensor == "mag":
-            inc, source = inclination_of(cal, inclination)
-            text += f", heading up to {heading_error_deg(err, inc):.4f} deg (inclination {inc:g} deg, {source})"
+            worst = heading_error_deg(err, inc)
+        else:  # a tilt error moves a tilt-compensated heading too, by up to ≈ tilt · tan(inclination)
+            worst = heading_error_deg(np.eye(3), inc, acc_error=err)
+        text += f", heading up to {worst:.4f} deg (inclination {inc:g} deg, {source})"
         losses.append(Loss("cross_axis", largest, "", text))
     return d, losses

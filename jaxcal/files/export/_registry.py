@@ -1,0 +1,48 @@
+"""The registry of targets and the one entry point, `export`."""
+
+from __future__ import annotations
+
+from ...errors import InputError
+from . import ardupilot, c, fusion, jsonfile, px4
+from ._common import Compass, Sensor, resolve
+from ._result import Export
+
+FORMATS = {m.NAME: m for m in (ardupilot, px4, c, fusion, jsonfile)}
+
+
+def export(cal: Sensor | Compass, fmt: str, *, instance: int | None = None, units: str | None = None,
+           sensor: str | None = None, inclination: float | None = None, strict: bool = False) -> Export:
+    """Export `cal` (from `load`) as target `fmt`.
+
+    **Arguments:**
+    - `instance`: the target's sensor number (ArduPilot 1–3, PX4 0–3; default the first).
+    - `units`, `sensor`: override the calibration's (a calibration of an x,y,z file has none).
+    - `inclination`: degrees, for the heading error a dropped rotation costs (default the
+      calibration's `inclination_deg`, else 65°).
+    - `strict`: refuse (`InputError`) when the target cannot represent the calibration exactly.
+
+    **Returns:** an `Export`. Bad input — an unknown format, an instance the target does not
+    have, a compass for a sensor-only target, unknown units where physical ones are needed —
+    raises `InputError`."""
+    if fmt not in FORMATS:
+        raise InputError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
+    target = FORMATS[fmt]
+    if instance is not None and instance not in target.INSTANCES:
+        if not target.INSTANCES:
+            raise InputError(f"--instance: {fmt} has no sensor numbering")
+        raise InputError(f"--instance {instance}: {fmt} numbers its sensors "
+                         f"{', '.join(map(str, target.INSTANCES))}")
+    inst = instance if instance is not None else (target.INSTANCES[0] if target.INSTANCES else None)
+    if isinstance(cal, Compass):
+        if not target.COMPASS:
+            raise InputError(f"{fmt} holds one sensor's calibration and cannot represent a compass (the rotation "
+                             f"between the triads and to the body); use --format c, fusion or json")
+        if units is not None or sensor is not None:
+            raise InputError("--units/--sensor apply to a sensor calibration, not a compass")
+    else:
+        cal = resolve(cal, units, sensor, need_units=False)
+    out = target.export(cal, instance=inst, inclination=inclination)
+    if strict and out.losses:
+        raise InputError(f"--strict: {fmt} cannot represent this calibration exactly: "
+                         + "; ".join(l.text for l in out.losses))
+    return out
