@@ -562,3 +562,13 @@ def test_a_compass_whose_accelerometer_has_no_units_is_refused_by_fusion(compass
     with pytest.raises(InputError, match="Fusion needs"):
         export(load(p), "fusion")
     assert export(load(p), "c").exact  # C keeps the calibration's units
+
+
+def test_an_unconverged_or_flagged_calibration_is_exported_with_a_warning(cal_file, run_cli, tmp_path):
+    rec = record(MAG, unit="SN3", flags=["weak_coverage"])
+    rec["converged"], rec["reason"] = False, "not converged: the step limit was reached"
+    p = tmp_path / "bad.json"
+    io.save_json(p, rec)
+    code, out, err = run_cli("export", p, "--format", "c")
+    assert code == 0 and "did not converge (not converged: the step limit" in err and "weak_coverage" in err
+    assert not any("WARNING" in n for n in export(load(cal_file()), "c").notes)

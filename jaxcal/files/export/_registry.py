@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from ...errors import InputError
 from . import ardupilot, c, fusion, jsonfile, px4
 from ._common import Compass, Sensor, resolve
@@ -42,7 +44,23 @@ def export(cal: Sensor | Compass, fmt: str, *, instance: int | None = None, unit
     else:
         cal = resolve(cal, units, sensor, need_units=False)
     out = target.export(cal, instance=inst, inclination=inclination)
+    warnings = _warnings(cal)
+    if warnings:
+        out = dataclasses.replace(out, notes=out.notes + warnings)
     if strict and out.losses:
         raise InputError(f"--strict: {fmt} cannot represent this calibration exactly: "
                          + "; ".join(l.text for l in out.losses))
     return out
+
+
+def _warnings(cal) -> tuple[str, ...]:
+    """What the user should know before flashing: an unconverged fit, a flagged batch unit."""
+    out = []
+    triads = [("acc", cal.acc), ("mag", cal.mag)] if isinstance(cal, Compass) else [(None, cal)]
+    for name, t in triads:
+        rec, where = t.record, f"{name} calibration" if name else "the calibration"
+        if rec.get("converged") is False:
+            out.append(f"WARNING: {where} did not converge ({rec.get('reason', 'no reason given')})")
+        if rec.get("flags"):
+            out.append(f"WARNING: {where} was flagged in its batch: {', '.join(map(str, rec['flags']))}")
+    return tuple(out)
