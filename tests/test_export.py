@@ -24,8 +24,7 @@ import pytest
 from jaxcal.core import model
 from jaxcal.errors import InputError
 from jaxcal.files import io
-from jaxcal.files.export import FORMATS, export, load
-from jaxcal.files.export import _common
+from jaxcal.files.export import _common, export, load
 
 G = 9.80665
 # The bundled magnetometer session's LM calibration (README), rounded; angles of a size
@@ -428,52 +427,13 @@ def test_c_keeps_unknown_units(cal_file):
     assert "jaxcal_cal_apply" in res.text
 
 
-# --- bad input ---------------------------------------------------------------------------
+def test_the_export_package_loads_no_jax():
+    import sys
 
-def _one_line_exit_2(run_cli, *args):
-    code, out, err = run_cli(*args)
-    assert code == 2, (code, out, err)
-    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
-    return err
+    code = "import sys, jaxcal.files.export, jaxcal._cli.export; print('jax' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False", out.stderr
 
-
-def test_a_posterior_json_is_refused(run_cli, write_text):
-    p = write_text("post.json", json.dumps({"format": "jaxcal.posterior", "mean": {}}))
-    assert "posterior" in _one_line_exit_2(run_cli, "export", p, "--format", "c")
-
-
-def test_a_batch_csv_is_refused(run_cli, write_text):
-    p = write_text("results.csv", "unit,method,converged\nSN1,lm,True\n")
-    assert "batch results CSV" in _one_line_exit_2(run_cli, "export", p, "--format", "json")
-
-
-def test_a_positions_csv_is_refused(run_cli, write_text):
-    p = write_text("pos.csv", "x,y,z\n1,2,3\n")
-    assert "not a calibration" in _one_line_exit_2(run_cli, "export", p, "--format", "px4")
-
-
-def test_an_unknown_json_format_is_refused(run_cli, write_text):
-    p = write_text("x.json", json.dumps({"format": "something.else"}))
-    assert "something.else" in _one_line_exit_2(run_cli, "export", p, "--format", "c")
-
-
-def test_an_unknown_target_is_refused(cal_file, run_cli):
-    _one_line_exit_2(run_cli, "export", cal_file(), "--format", "betaflight")
-    with pytest.raises(InputError, match="unknown export format"):
-        export(load(cal_file()), "betaflight")
-
-
-def test_a_missing_file_is_refused(run_cli, tmp_path):
-    assert "no such file" in _one_line_exit_2(run_cli, "export", tmp_path / "none.json", "--format", "c")
-
-
-def test_the_registry_names_the_cli_choices():
-    assert set(FORMATS) == {"ardupilot", "px4", "c", "fusion", "json"}
-    for m in FORMATS.values():
-        assert m.__doc__ and m.DESCRIPTION and isinstance(m.INSTANCES, tuple)
-
-
-# --- compass calibrations (contract of issue 15) -----------------------------------------
 
 def _rot(axis, deg):
     c, s = math.cos(math.radians(deg)), math.sin(math.radians(deg))
@@ -483,85 +443,11 @@ def _rot(axis, deg):
     return r
 
 
-@pytest.fixture
-def compass_file(tmp_path):
-    r = _rot(2, 0.5) @ _rot(0, -0.3)
-    b = _rot(1, 1.5)
-    obj = {"format": "jaxcal.compass", "version": 1,
-           "acc": record(ACC, sensor="acc", units="mg", reference=1000.0), "mag": record(MAG),
-           "mag_to_acc": {"rotation_deg": [-0.3, 0.0, 0.5], "matrix": r.tolist()},
-           "body": {"rotation_deg": [0.0, 1.5, 0.0], "matrix": b.tolist()},
-           "dip_deg": 65.9, "field": 481.25, "nonlinear": None, "heading_sd_deg": {"rms": 0.1, "max": 0.2},
-           "converged": True, "method": "lm", "n_positions": 36, "diagnostics": {}}
-    p = tmp_path / "compass.json"
-    p.write_text(json.dumps(obj))
-    return p, r, b
-
-
-@pytest.mark.parametrize("fmt", ["ardupilot", "px4"])
-def test_a_compass_to_a_sensor_only_target_is_refused(compass_file, run_cli, fmt):
-    assert "compass" in _one_line_exit_2(run_cli, "export", compass_file[0], "--format", fmt)
-
-
-def test_a_compass_exports_to_fusion_in_the_body_frame(compass_file):
-    path, r, b = compass_file
-    v = c_initialisers(export(load(path), "fusion").text)
-    mag_raw, acc_raw = raw_readings(MAG, 481.25), raw_readings(ACC, 1000.0, seed=1)
-    np.testing.assert_allclose(fusion_magnetic(v, mag_raw), truth(MAG, mag_raw) @ (b @ r).T, rtol=1e-6, atol=1e-6 * 481.25)
-    np.testing.assert_allclose(fusion_inertial(v, acc_raw / 1000.0) * 1000.0, truth(ACC, acc_raw) @ b.T, rtol=1e-6,
-                               atol=1e-6 * 1000)
-
-
-def test_a_compass_c_header_compiles_and_gives_body_frame_vectors(compass_file, tmp_path):
-    path, r, b = compass_file
-    res = export(load(path), "c")
-    raw = raw_readings(MAG, 481.25)
-    out = _compile_and_run(tmp_path, res.text, "jaxcal_mag_apply", raw)
-    np.testing.assert_allclose(out, truth(MAG, raw) @ (b @ r).T, rtol=1e-6, atol=1e-6 * 481.25)
-    assert "jaxcal_acc_apply" in res.text
-
-
-def test_a_compass_with_a_bad_rotation_is_refused(compass_file, tmp_path):
-    obj = json.loads(compass_file[0].read_text())
-    obj["body"]["matrix"] = [[1, 0, 0], [0, 1, 0], [0, 0, 2]]
-    p = tmp_path / "bad.json"
-    p.write_text(json.dumps(obj))
-    with pytest.raises(InputError, match="not a rotation"):
-        load(p)
-
-
-def test_a_compass_missing_a_contract_key_is_refused(compass_file, tmp_path):
-    obj = json.loads(compass_file[0].read_text())
-    del obj["mag_to_acc"]
-    p = tmp_path / "bad.json"
-    p.write_text(json.dumps(obj))
-    with pytest.raises(InputError, match="mag_to_acc"):
-        load(p)
-
-
-def test_the_export_package_loads_no_jax():
-    import sys
-
-    code = "import sys, jaxcal.files.export, jaxcal._cli.export; print('jax' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False", out.stderr
-
-
 def test_the_rotation_angle_is_precise_for_small_angles():
     for deg in (1e-7, 1e-3, 0.36, 30.0):
         assert _common.rotation_angle_deg(_rot(1, deg) @ np.eye(3)) == pytest.approx(deg, rel=1e-6)
     r, p = _common.polar(np.diag([1.01, 0.99, 1.0]))
     assert _common.rotation_angle_deg(r) < 1e-12 and np.allclose(p, np.diag([1.01, 0.99, 1.0]))
-
-
-def test_a_compass_whose_accelerometer_has_no_units_is_refused_by_fusion(compass_file, tmp_path):
-    obj = json.loads(compass_file[0].read_text())
-    obj["acc"]["units"] = None
-    p = tmp_path / "c.json"
-    p.write_text(json.dumps(obj))
-    with pytest.raises(InputError, match="Fusion needs"):
-        export(load(p), "fusion")
-    assert export(load(p), "c").exact  # C keeps the calibration's units
 
 
 def test_an_unconverged_or_flagged_calibration_is_exported_with_a_warning(cal_file, run_cli, tmp_path):

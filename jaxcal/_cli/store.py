@@ -77,6 +77,6 @@ def run(args):
             k, z = dr.worst
             text = (f"largest {k} {dr.change[k]:+.4g} = {z:+.2f} CRB sd" if k is not None
                     else "no crb_sd: " + ", ".join(f"{k} {v:+.3g}" for k, v in dr.change.items()))
-        print(f"{e.date.isoformat():<32} {e.sensor:<8} {str(c.get('method', '-')):<10} "
-              f"{(f'{rmse:.4g}' if isinstance(rmse, (int, float)) else '-'):>10}  {str(e.jaxcal_version):<10} {text}")
+        print(f"{e.date.isoformat():<32} {e.sensor:<8} {c.get('method', '-')!s:<10} "
+              f"{(f'{rmse:.4g}' if isinstance(rmse, (int, float)) else '-'):>10}  {e.jaxcal_version!s:<10} {text}")
     return 0

@@ -60,7 +60,7 @@ def parse_date(text: str, *, end_of_day: bool = False) -> dt.datetime:
             d = dt.datetime.fromisoformat(text)
     except ValueError:
         raise InputError(f"{text!r} is not a date; use ISO 8601 such as 2026-12-15 or 2026-12-15T09:30") from None
-    return d if d.tzinfo else d.replace(tzinfo=dt.timezone.utc)
+    return d if d.tzinfo else d.replace(tzinfo=dt.UTC)
 
 
 def _safe(unit: str) -> str:
@@ -113,11 +113,11 @@ def add(store_dir, calibration, unit: str, *, date=None, source: str | None = No
         except json.JSONDecodeError as e:
             raise InputError(f"{calibration}: not a calibration JSON ({e})") from None
     sensor = _check(calibration, source or f"unit {unit}")
-    when = date if isinstance(date, dt.datetime) else (parse_date(date) if date else dt.datetime.now(dt.timezone.utc))
-    when = when if when.tzinfo else when.replace(tzinfo=dt.timezone.utc)
+    when = date if isinstance(date, dt.datetime) else (parse_date(date) if date else dt.datetime.now(dt.UTC))
+    when = when if when.tzinfo else when.replace(tzinfo=dt.UTC)
     folder = os.path.join(os.fspath(store_dir), _safe(unit))
     os.makedirs(folder, exist_ok=True)
-    stem = when.astimezone(dt.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ") + f"-{_safe(sensor)}"
+    stem = when.astimezone(dt.UTC).strftime("%Y%m%dT%H%M%S%fZ") + f"-{_safe(sensor)}"
     path, k = os.path.join(folder, stem + ".json"), 1
     while os.path.exists(path):
         path, k = os.path.join(folder, f"{stem}-{k}.json"), k + 1
@@ -136,7 +136,7 @@ def add_batch(store_dir, batch, *, sensor: str | None = None, units: str | None 
     iterable of calibration records with a `unit` key (the files of `jaxcal batch
     --json-dir`; those with `flags` or not converged are skipped). One date for all (default
     now). Returns the paths written, in unit order."""
-    when = date if isinstance(date, dt.datetime) else (parse_date(date) if date else dt.datetime.now(dt.timezone.utc))
+    when = date if isinstance(date, dt.datetime) else (parse_date(date) if date else dt.datetime.now(dt.UTC))
     out = []
     if hasattr(batch, "record") and hasattr(batch, "ok"):
         for i, ok in enumerate(batch.ok):

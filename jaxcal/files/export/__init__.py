@@ -12,6 +12,11 @@ registry the CLI's choices and the tests loop over.
 
 from __future__ import annotations
 
-from ._common import Compass as Compass, Sensor as Sensor, load as load, resolve as resolve
-from ._registry import FORMATS as FORMATS, export as export
-from ._result import Export as Export, Loss as Loss
+from ._common import Compass as Compass
+from ._common import Sensor as Sensor
+from ._common import load as load
+from ._common import resolve as resolve
+from ._registry import FORMATS as FORMATS
+from ._registry import export as export
+from ._result import Export as Export
+from ._result import Loss as Loss

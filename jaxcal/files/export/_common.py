@@ -56,7 +56,7 @@ class Sensor:
 
         return model.from_dict(self.record["params"])
 
-    def in_units(self, units: str) -> "Sensor":
+    def in_units(self, units: str) -> Sensor:
         """The same calibration with readings and output in `units` (M is dimensionless;
         the bias and the reference scale)."""
         k = factor(self.units, units)
@@ -87,7 +87,9 @@ def factor(from_units: str | None, to_units: str) -> float:
 
 
 def _sensor(rec: dict, where: str) -> Sensor:
-    from ...core import model  # JAX: loaded when a calibration is, not when the CLI starts
+    from ...core import (
+        model,  # JAX: loaded when a calibration is, not when the CLI starts
+    )
 
     params = model.from_dict(rec["params"])
     return Sensor(sensor=rec.get("sensor"), units=rec.get("units"), matrix=np.asarray(model.matrix(params)),
@@ -296,7 +298,7 @@ def symmetric_part(cal: Sensor, inclination: float | None):
                                f"worth up to {worst:.4f} deg of heading (attitudes within 60 deg of level, "
                                f"inclination {inc:g} deg, {source})"))
         else:
-            tilt, mag = vector_error(r.T)
+            tilt, _ = vector_error(r.T)
             losses.append(Loss("rotation", angle, "deg",
                                f"a symmetric matrix drops the rotation of T·SF's polar factor, {angle:.4f} deg "
                                f"(worst-case tilt error {tilt:.4f} deg)"))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import Compass, Sensor
+from ._common import Compass
 from ._result import Export
 
 NAME = "c"

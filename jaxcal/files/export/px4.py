@@ -59,7 +59,7 @@ def export(cal: Sensor, *, instance: int, inclination=None) -> Export:
     if cal.sensor == "mag":
         for k, (i, j) in enumerate(((0, 1), (0, 2), (1, 2))):
             values[nm["odiag"][k]] = s[i, j]
-    lines = [f"# Onboard parameters for Vehicle 1", "#",
+    lines = ["# Onboard parameters for Vehicle 1", "#",
              f"# jaxcal export: {cal.sensor} calibration, PX4 calibration slot {instance}"]
     lines += [f"# {n}" for n in notes]
     lines += [f"# DROPPED: {l.text}" for l in losses] or ["# exact: PX4 applies this calibration as fitted"]
