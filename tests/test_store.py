@@ -107,7 +107,7 @@ def test_add_batch_stores_every_passing_unit_of_a_real_batch(tmp_path):
     ys[1] = ys[1][:5]  # too few positions: flagged, not stored
     r = calibrate_batch(ys, 481.25, unit=["A1", "A2", "A3"])
     assert list(r.ok) == [True, False, True]
-    paths = store.add_batch(tmp_path, r, sensor="mag", units="mG", date=dt.datetime(2026, 5, 1, tzinfo=dt.timezone.utc))
+    paths = store.add_batch(tmp_path, r, sensor="mag", units="mG", date=dt.datetime(2026, 5, 1, tzinfo=dt.UTC))
     assert [os.path.basename(os.path.dirname(p)) for p in paths] == ["A1", "A3"]
     got = store.get(tmp_path, "A3")
     assert got.calibration == json.loads(json.dumps(r.record(2, sensor="mag", units="mG")))
