@@ -18,7 +18,7 @@ import sys
 from .errors import InputError
 
 COMMANDS = ("simulate", "calibrate", "compare", "heading", "posterior", "batch",
-            "record", "capture", "segment", "demo")
+            "record", "capture", "segment", "demo", "export", "apply", "store")
 
 
 class _Parser(argparse.ArgumentParser):
