@@ -115,3 +115,25 @@ def test_add_batch_stores_every_passing_unit_of_a_real_batch(tmp_path):
     # the --json-dir records work too: the unit's own key, flagged ones skipped
     recs = [r.record(i, sensor="mag", units="mG") for i in (0, 2)] + [{**rec(), "unit": "X", "flags": ["weak_coverage"]}]
     assert len(store.add_batch(tmp_path / "b", recs)) == 2
+
+
+def test_batch_cli_store_adds_every_passing_unit(tmp_path, run_cli):
+    """`jaxcal batch --store DIR`: the units with no flag land in the store, the others not."""
+    from jaxcal.sim.simulator import simulate
+
+    rows = []
+    for u, seed in (("S1", 1), ("S2", 2), ("S3", 3)):
+        y = simulate(preset="adis16405-random", sensor="mag", seed=seed).mag
+        if u == "S2":
+            y = y[:5]  # too few positions: refused, not stored
+        rows += [(u, *map(float, r)) for r in y]
+    path = tmp_path / "line.csv"
+    io.write_csv(path, {"unit": [r[0] for r in rows], "mag_x": [r[1] for r in rows],
+                        "mag_y": [r[2] for r in rows], "mag_z": [r[3] for r in rows]})
+    code, out, err = run_cli("batch", path, "--sensor", "mag", "--reference", "481.25", "--min-per-quadrant", "0",
+                             "--out", tmp_path / "res.csv", "--store", tmp_path / "store")
+    assert code == 1, err  # one unit refused
+    assert "stored 2 passing unit(s)" in out
+    assert sorted(e.unit for e in store.entries(tmp_path / "store")) == ["S1", "S3"]
+    got = store.get(tmp_path / "store", "S3")
+    assert got.sensor == "mag" and got.calibration["units"] == "mG" and got.calibration["converged"]

@@ -36,6 +36,8 @@ def add_arguments(p):
     p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
     p.add_argument("--out", required=True, metavar="results.csv", help="the results CSV (one row per unit)")
     p.add_argument("--json-dir", metavar="DIR", help="write one calibration JSON per fitted unit into DIR")
+    p.add_argument("--store", metavar="DIR", help="add every passing unit (no flag) to the calibration store DIR "
+                                                  "(see jaxcal store)")
     q = p.add_argument_group("QA thresholds (a unit beyond one is flagged)")
     q.add_argument("--max-rmse", type=float, metavar="X", help="RMSE after calibration, data units")
     q.add_argument("--max-sigma", type=float, metavar="X", help="sigma after calibration, data units squared")
@@ -147,4 +149,9 @@ def run(args):
         for i in fitted:
             save_json(os.path.join(args.json_dir, names[i] + ".json"), res.record(i, sensor=inp.sensor, units=inp.units))
         print(f"wrote {len(fitted)} calibration JSON file(s) to {args.json_dir}")
+    if args.store:
+        from ..files import store
+
+        paths = store.add_batch(args.store, res, sensor=inp.sensor, units=inp.units, source=args.input)
+        print(f"stored {len(paths)} passing unit(s) in {args.store}")
     return 0 if ok == n else 1
