@@ -32,6 +32,7 @@ _API = {
     "Params": "jaxcal.core.model",
     "ENGINES": "jaxcal.core.engines",
     "solve": "jaxcal.core.engines",
+    "fit": "jaxcal.core.fit",
     "LM": "jaxcal.core.engines",
     "GaussNewton": "jaxcal.core.engines",
     "Dogleg": "jaxcal.core.engines",
