@@ -4,7 +4,8 @@ arguments (a command's options may come from the engine registry, which loads JA
 heavy imports happen inside `run`, so `--help` and the recorder start fast.
 
 Bad input ends with a one-line message on stderr and exit code 2 (no traceback);
-`JAXCAL_DEBUG=1` shows the traceback. `KeyboardInterrupt` ends with exit code 130.
+`JAXCAL_DEBUG=1` shows the traceback. `KeyboardInterrupt` ends with exit code 130; a reader
+that closes stdout early (`| head`) ends it quietly with 0.
 """
 
 from __future__ import annotations
@@ -70,6 +71,8 @@ def main(argv=None) -> int:
     enable_compilation_cache()
     try:
         code = args._run(args)
+    except BrokenPipeError:  # before OSError, of which it is one
+        return _reader_went_away()
     except (InputError, ValueError, OSError) as e:
         if os.environ.get("JAXCAL_DEBUG"):
             raise
@@ -79,7 +82,20 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print(f"jaxcal {args.command}: interrupted", file=sys.stderr)
         return 130
+    try:
+        sys.stdout.flush()  # a reader that left early (`| head`) is seen here, or at exit
+    except BrokenPipeError:
+        return _reader_went_away()
     return int(code or 0)
+
+
+def _reader_went_away() -> int:
+    """The reader of stdout closed the pipe (`jaxcal heading ... | head -4`): what it wanted
+    it has; end quietly with 0, as Unix tools do, without a second error when Python flushes
+    stdout at exit."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 0
 
 
 if __name__ == "__main__":

@@ -356,3 +356,27 @@ def test_step_limit_at_the_optimum_passes_the_gradient_test(method):
     res = jaxcal.calibrate(y, 1000.0, method=dataclasses.replace(ENGINES[method], max_steps=1), init=best.params)
     assert res.converged, res.reason
     assert res.sigma_after == pytest.approx(best.sigma_after, rel=1e-9)
+
+
+def test_nine_positions_warn_of_no_residual_dof_and_the_json_is_still_written(run_cli, write_columns, tmp_path):
+    """Exactly nine positions fit exactly: the warning says so, the CRB and the noise sd are
+    reported as unknown (null, n/a), and the JSON — which cannot hold an infinity — is written."""
+    y = _acc()[::4][:9]
+    with pytest.warns(RuntimeWarning, match="no residual degrees of freedom"):
+        res = jaxcal.calibrate(y, 1000.0)
+    assert res.diagnostics["residual_dof"] == 0 and all(v is None for v in res.crb_sd.values())
+    path = write_columns("nine.csv", {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    code, out, err = run_cli("calibrate", path, "--reference", "1000", "--json", tmp_path / "nine.json")
+    assert code == 0, err
+    assert "no residual degrees of freedom" in err and "CRB sd n/a: no residual degrees of freedom" in out
+    rec = load_calibration(tmp_path / "nine.json")
+    assert rec["noise_sd"] is None and rec["diagnostics"]["residual_dof"] == 0
+
+
+def test_a_json_that_cannot_be_written_leaves_no_truncated_file(tmp_path):
+    from jaxcal.files.io import save_json
+
+    path = tmp_path / "bad.json"
+    with pytest.raises(ValueError):
+        save_json(path, {"a": 1.0, "b": float("inf")})
+    assert not path.exists()

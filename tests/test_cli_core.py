@@ -442,3 +442,26 @@ def test_console_script_error_has_no_traceback(run_console):
     assert r.returncode == 2
     assert "Traceback" not in r.stderr
     assert r.stderr.strip().splitlines() == ["jaxcal heading: error: missing.csv: no such file"]
+
+
+def test_a_reader_that_leaves_early_ends_the_command_quietly(write_columns, tmp_path):
+    """`jaxcal heading ... | head -1`: the reader closes the pipe after one line; the command
+    ends with 0 and says nothing on stderr (no "Broken pipe" error)."""
+    import shutil
+    import subprocess
+
+    from conftest import HANG_GUARD_S
+
+    rng = np.random.default_rng(0)
+    n = 6000  # more output than a pipe buffers, so the writer meets the closed pipe
+    acc = rng.normal(size=(n, 3)) + [0, 0, -1000.0]
+    mag = rng.normal(size=(n, 3)) + [200.0, 0, 400.0]
+    path = write_columns("many.csv", {f"{s}_{a}": v[:, i] for s, v in (("acc", acc), ("mag", mag))
+                                      for i, a in enumerate("xyz")})
+    exe = shutil.which("jaxcal") or pytest.fail("the jaxcal console script is not installed")
+    proc = subprocess.Popen([exe, "heading", str(path), "--uncalibrated"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    assert proc.stdout.readline().startswith("pitch_deg")
+    proc.stdout.close()
+    _, err = proc.communicate(timeout=HANG_GUARD_S)
+    assert proc.returncode == 0 and "Broken pipe" not in err and "Error" not in err, err

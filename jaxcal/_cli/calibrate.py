@@ -75,6 +75,7 @@ def parse_reference(args, units):
 
 
 def run(args):
+    import math
     import sys
     import warnings
 
@@ -101,13 +102,15 @@ def run(args):
     print(f"method {label}: {state} ({res.reason}), {res.iterations} iterations"
           + (f", {res.evaluations} sigma evaluations" if res.evaluations else ""))
     d = model.to_dict(res.params)
+    no_crb = "  (CRB sd n/a: no residual degrees of freedom)" if res.diagnostics["residual_dof"] <= 0 else ""
     for k in model.PARAM_KEYS:
         unit = "deg" if k.endswith("_deg") else ("" if k.startswith("sf") else u)
         crb = res.crb_sd.get(k)
-        print(f"  {k:<13} {d[k]:>12.6g} {unit:<4}" + (f"  (CRB sd {crb:.2g})" if crb is not None else ""))
+        print(f"  {k:<13} {d[k]:>12.6g} {unit:<4}" + (f"  (CRB sd {crb:.2g})" if crb is not None else no_crb))
     print(f"  sigma {res.sigma_before:.6g} -> {res.sigma_after:.6g} {u}^2;  RMSE {res.rmse_before:.4g} -> {res.rmse_after:.4g} {u}")
     cond = res.diagnostics["condition_number"]
-    print(f"  noise sd {res.noise_sd:.3g} {u} ({res.noise_sd_source}); Jacobian condition number "
+    noise = f"{res.noise_sd:.3g} {u}" if math.isfinite(res.noise_sd) else "n/a (no residual degrees of freedom)"
+    print(f"  noise sd {noise} ({res.noise_sd_source}); Jacobian condition number "
           + (f"{cond:.3g}" if cond is not None else "inf"))
     if args.json:
         save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units))

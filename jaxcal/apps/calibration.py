@@ -63,7 +63,8 @@ class Calibration:
             params=model.to_dict(self.params), sigma_before=self.sigma_before, sigma_after=self.sigma_after,
             rmse_before=self.rmse_before, rmse_after=self.rmse_after, converged=self.converged,
             iterations=self.iterations, n_positions=self.n_positions, reason=self.reason,
-            evaluations=self.evaluations, noise_sd=self.noise_sd, noise_sd_source=self.noise_sd_source,
+            evaluations=self.evaluations, noise_sd=self.noise_sd if math.isfinite(self.noise_sd) else None,
+            noise_sd_source=self.noise_sd_source,
             diagnostics=self.diagnostics, crb_sd=self.crb_sd, **extra,
         )
 
@@ -128,7 +129,7 @@ def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, interv
     noise = float(sm["noise_sd"])
     crb = crb_dict(sm["crb_sd"])
     diagnostics = report(engine.label, reason, converged, v, sm["coverage_before"], sm["coverage_after"],
-                         sm["condition_number"], sm["planarity"])
+                         sm["condition_number"], sm["planarity"], n_positions=len(y), noise_given=noise_sd is not None)
     notes = diagnostics["warnings"]
     if warn:
         for n in notes:
@@ -152,9 +153,10 @@ def crb_dict(sd) -> dict:
 
 
 def report(method, reason, converged, vector, coverage_before, coverage_after, condition_number,
-           planarity) -> dict:
+           planarity, *, n_positions: int, noise_given: bool) -> dict:
     """The `diagnostics` object of the calibration JSON, with its `warnings` (weak coverage,
-    poor conditioning, not converged), from one fit's numbers (shared with the batch)."""
+    poor conditioning, not converged, no residual degrees of freedom), from one fit's numbers
+    (shared with the batch)."""
     finite = bool(np.all(np.isfinite(np.asarray(vector))))
     cond = float(condition_number)
     ok_after, txt_after = checks.coverage_report(coverage_after if finite else coverage_before)
@@ -166,6 +168,13 @@ def report(method, reason, converged, vector, coverage_before, coverage_after, c
         notes.append(f"poorly determined: Jacobian condition number {cond:.3g}")
     if not converged:
         notes.append(f"{method}: {reason}")
+    dof = n_positions - model.N_PARAMS
+    if dof <= 0:
+        notes.append(f"{n_positions} positions leave no residual degrees of freedom: the nine parameters fit them "
+                     "exactly whatever the noise, so sigma after says nothing about the calibration"
+                     + ("" if noise_given else ", and the noise sd and the Cramer-Rao bound cannot be estimated "
+                        "(crb_sd is null; give noise_sd / --noise-sd)")
+                     + "; add positions (the paper uses 21 to 36)")
     return {
         "coverage_before": np.asarray(coverage_before).tolist(),
         "coverage_after": np.asarray(coverage_after).tolist(),
@@ -173,6 +182,7 @@ def report(method, reason, converged, vector, coverage_before, coverage_after, c
         "min_per_quadrant": dg.MIN_PER_QUADRANT,
         "condition_number": cond if math.isfinite(cond) else None,
         "planarity": float(planarity),
+        "residual_dof": int(dof),
         "warnings": notes,
     }
 

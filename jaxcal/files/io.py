@@ -253,9 +253,11 @@ def calibration_record(*, sensor, units, reference, method, params: dict, sigma_
 
 
 def save_json(path, obj) -> None:
+    """Write `obj` as JSON (strict: no NaN or infinity). The text is made before the file is
+    opened, so a value JSON cannot hold never leaves a truncated file behind."""
+    text = json.dumps(obj, indent=2, allow_nan=False) + "\n"
     with open(path, "w") as f:
-        json.dump(obj, f, indent=2, allow_nan=False)
-        f.write("\n")
+        f.write(text)
 
 
 def load_calibration(path) -> dict:

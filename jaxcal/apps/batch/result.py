@@ -221,7 +221,8 @@ class BatchResult:
         converged = bool(self.converged[i])
         reason = self.reason(i)
         diagnostics = report(self.engine.label, reason, converged, v, self.coverage_before[i], self.coverage_after[i],
-                             self.condition_number[i], self.planarity[i])
+                             self.condition_number[i], self.planarity[i], n_positions=int(self.n_positions[i]),
+                             noise_given=self.noise_sd_given)
         crb = crb_dict(self.crb_sd[i])
         ev = int(self.evaluations[i])
         return Calibration(
