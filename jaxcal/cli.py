@@ -34,9 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.required = True
     for name in COMMANDS:
         mod = importlib.import_module(f"jaxcal._cli.{name}")
-        p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
+        p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP),
+                           formatter_class=getattr(mod, "FORMATTER", argparse.HelpFormatter))
         mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _uses_jax=getattr(mod, "USES_JAX", True))
     return parser
 
 
@@ -60,9 +61,10 @@ def _glue_axis_values(argv: list[str]) -> list[str]:
 def main(argv=None) -> int:
     argv = _glue_axis_values(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
-    from ._config import enable_compilation_cache
+    if args._uses_jax:  # record and segment load no JAX at all (issue 16)
+        from ._config import enable_compilation_cache
 
-    enable_compilation_cache()
+        enable_compilation_cache()
     try:
         code = args._run(args)
     except (InputError, ValueError, OSError, KeyError) as e:

@@ -109,12 +109,12 @@ def test_parser_limits_frames_per_call():
 
 # --- ascii lines -------------------------------------------------------------------------
 
-@pytest.mark.parametrize("line", [b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0",
-                                  b"2068 -1206 20 -20 0 0 -300 200 -200 900 0 0\r",
-                                  b"  2068, -1206,\t20, -20, 0, 0, -300, 200, -200, 900, 0, 0 ",
-                                  b"2068,15178,20,16364,0,0,16084,200,16184,900,0,0"])  # unsigned codes
-def test_ascii_lines(line):
-    w = parse_ascii_line(line)
+@pytest.mark.parametrize("line, codes", [(b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0", "signed"),
+                                         (b"2068 -1206 20 -20 0 0 -300 200 -200 900 0 0\r", "signed"),
+                                         (b"  2068, -1206,\t20, -20, 0, 0, -300, 200, -200, 900, 0, 0 ", "signed"),
+                                         (b"2068,15178,20,16364,0,0,16084,200,16184,900,0,0", "unsigned")])
+def test_ascii_lines(line, codes):
+    w = parse_ascii_line(line, codes)
     assert adis.burst_codes(w).tolist() == [2068, -1206, 20, -20, 0, 0, -300, 200, -200, 900, 0, 0]
     assert not (w & (adis.ND_BIT | adis.EA_BIT)).any()
 
@@ -214,7 +214,7 @@ def test_ascii_end_to_end(run_cli, tmp_path):
 
 def test_ascii_blank_separated_unsigned_codes(run_cli, tmp_path):
     with Emulator("ascii", session(), ascii_sep="  ", ascii_unsigned=True) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 200)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 200, "--ascii-codes", "unsigned")
     assert code == 0, err
     rec = read_record(path)
     assert_matches_sent(rec, emu.intact()[:200])

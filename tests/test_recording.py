@@ -13,6 +13,7 @@ import pytest
 from _emulator_helpers import assert_matches_sent, read_record, session
 
 import jaxcal
+import jaxcal.files.io
 from jaxcal.device import adis16405 as adis
 from jaxcal.core import model
 from jaxcal.device.bridges import Batch, StreamBridge

@@ -1,11 +1,36 @@
+import argparse
+
 HELP = "record ADIS16405 samples from a serial bridge into a CSV file"
-DESCRIPTION = """Record ADIS16405 bursts through a bridge (usb-iss: a Devantech USB-ISS on the SPI bus;
-stream: jaxcal's binary frames from a microcontroller, see docs/stream-format.md; ascii: lines of
-12 integers) into FILE.csv, one decoded row per sample:
+DESCRIPTION = """Record ADIS16405 bursts through a bridge into FILE.csv, one decoded row per sample:
 t,seq,supply_v,gyro_x,gyro_y,gyro_z,acc_x,acc_y,acc_z,mag_x,mag_y,mag_z,temp_c,aux_v,nd,ea,diag
-(s, -, V, deg/s, mg, mG, degC, V; nd/ea: 12-bit masks of the words' flags; diag: DIAG_STAT read
-when EA was set). Rows are flushed as they arrive; a summary is printed at the end. --port takes a
-device (/dev/ttyUSB0, COM3) or a pyserial URL (socket://host:port, rfc2217://host:port, loop://)."""
+(s, -, V, deg/s, mg, mG, degC, V). nd/ea: 12-bit masks of the words' ND/EA flags, bit k = word k
+in burst order (bit 0 SUPPLY, 1-3 X/Y/ZGYRO, 4-6 X/Y/ZACCL, 7-9 X/Y/ZMAGN, 10 TEMP, 11 AUX_ADC;
+4095 = every word). diag: DIAG_STAT read when EA was set, else 0. Rows are flushed as they
+arrive; a summary of the bridge's counters is printed at the end. --port takes a device
+(/dev/ttyUSB0, COM3) or a pyserial URL (socket://host:port, rfc2217://host:port, loop://).
+
+usb-iss: a Devantech USB-ISS on the SPI bus. Input is cleared before every command; every reply
+is checked (first byte, length, and a burst's ND/EA flags, 12-bit words and value ranges); a bad
+or missing reply is drained and the command sent again, at most 3 tries, each waiting
+min(1 s, timeout/3). Counted: retries, rejected replies, missing replies, stray bytes.
+
+stream: jaxcal's binary frames (docs/stream-format.md). seq starts at the first frame's own
+counter and is unwrapped; garbage bytes are those of no accepted or CRC-failed frame; with
+d = (seq - previous) mod 65536, d = 1 is the next frame, 2..32768 a gap of d-1, and 0 or
+>= 32769 a bridge restart.
+
+ascii: one line per sample, 12 decimal integers in burst order separated by one comma (blanks
+around it allowed) or by blanks; LF or CR LF line ends; blank lines skipped; no underscores,
+signs other than '-', or fractions. Signed words are -8192..8191 (TEMP -2048..2047), or the raw
+codes 0..16383 with --ascii-codes unsigned. Other lines are counted as bad lines. seq counts
+the lines accepted from 0.
+
+Exit codes: 0 stopped by --count/--duration; 1 an unexpected internal error (a traceback; please
+report it); 2 bad arguments, or the bridge failed (port gone, silence, retries used up) - FILE
+then holds every row received before that; 130 Ctrl-C (FILE holds every row received)."""
+FORMATTER = argparse.RawDescriptionHelpFormatter
+#: jaxcal.cli: this command computes nothing with JAX (a recorder starts fast, issue 16).
+USES_JAX = False
 
 
 def add_bridge_arguments(p):
@@ -26,6 +51,9 @@ def add_bridge_arguments(p):
                         "stream/ascii send at their firmware's rate")
     p.add_argument("--avg", type=int, metavar="M", choices=range(8),
                    help="usb-iss: SENS_AVG filter, 2**M taps (default: leave as set)")
+    p.add_argument("--ascii-codes", choices=("signed", "unsigned"), default="signed",
+                   help="ascii: signed words written sign-extended (-8192..8191, default) or as raw "
+                        "two's-complement codes (0..16383, 16383 = -1)")
 
 
 def open_bridge(args):
@@ -39,8 +67,10 @@ def open_bridge(args):
               f"(the bridge sends at its firmware's rate)", file=sys.stderr)
     if args.avg is not None and args.bridge != "usb-iss":
         print(f"jaxcal {args.command}: note: --avg applies to usb-iss only; ignored", file=sys.stderr)
+    if args.ascii_codes != "signed" and args.bridge != "ascii":
+        print(f"jaxcal {args.command}: note: --ascii-codes applies to ascii only; ignored", file=sys.stderr)
     return make_bridge(args.bridge, args.port, timeout=args.timeout, baudrate=args.baud, gyro_range=args.gyro_range,
-                       rate=args.rate, taps_log2=args.avg).open()
+                       rate=args.rate, taps_log2=args.avg, codes=args.ascii_codes).open()
 
 
 def add_arguments(p):

@@ -3,6 +3,8 @@ DESCRIPTION = """Find the still intervals of a continuous recording (jaxcal reco
 --window samples whose gyro and accelerometer sd are under the thresholds. Each interval of at
 least --min-samples samples is averaged into one position of the positions CSV; shorter ones are
 rejected and reported."""
+#: jaxcal.cli: this command computes nothing with JAX.
+USES_JAX = False
 
 
 def add_arguments(p):

@@ -307,23 +307,38 @@ def decode_burst(words, *, gyro_range: int = 300) -> Burst:
     return Burst(**_physical(codes, gyro_range), codes=codes, nd=(w & ND_BIT) != 0, ea=(w & EA_BIT) != 0)
 
 
-def words_from_codes(codes) -> np.ndarray:
+CODE_FORMS = ("either", "signed", "unsigned")
+
+
+def words_from_codes(codes, form: str = "either") -> np.ndarray:
     """Data codes whose flag bits were stripped (…, 12, burst order) → words with the
     flags clear (uint16).
 
-    Both storage forms of public logs are accepted and mean the same thing: unsigned
-    two's-complement codes (0..16383 for 14-bit words, 16383 = −1) and already sign-extended
-    values (−8192..8191). A value outside both ranges raises `ValueError` naming it."""
+    `form` says how the two's-complement words (gyro, acc, mag, temp) are written:
+
+    - `'signed'`: sign-extended, −8192..8191 (−2048..2047 for TEMP); strict, no
+      ambiguity: 9000 on a gyro word is an error, not −7384;
+    - `'unsigned'`: the raw two's-complement code, 0..16383 (0..4095), 16383 = −1;
+    - `'either'` (the default, for public logs stored either way): −8192..16383, a value
+      in 8192..16383 read as unsigned.
+
+    SUPPLY and AUX_ADC are unsigned in every form (0..16383 and 0..4095). A value outside
+    the range of its form raises `ValueError` naming it."""
+    if form not in CODE_FORMS:
+        raise ValueError(f"form must be one of {', '.join(CODE_FORMS)}, got {form!r}")
     c = np.asarray(codes)
     _check_last_axis(c, "codes")
     c = c.astype(np.int64)
-    bad = (c < CODE_MIN) | (c > MASKS)
+    lo = np.zeros(BURST_WORDS, dtype=np.int64) if form == "unsigned" else CODE_MIN
+    hi = CODE_MAX if form == "signed" else MASKS
+    bad = (c < lo) | (c > hi)
     if bad.any():
         idx = np.argwhere(bad)[0]
         k = idx[-1]
+        kind = {"signed": "signed ", "unsigned": "unsigned "}.get(form, "") if SIGNED[k] else ""
         raise ValueError(
-            f"{BURST_NAMES[k]} code {int(c[tuple(idx)])} is outside the {BITS[k]}-bit range "
-            f"{int(CODE_MIN[k])}..{int(MASKS[k])}"
+            f"{BURST_NAMES[k]} code {int(c[tuple(idx)])} is outside the {BITS[k]}-bit {kind}range "
+            f"{int(lo[k])}..{int(hi[k])}"
         )
     return (c & MASKS).astype(np.uint16)
 
@@ -331,6 +346,68 @@ def words_from_codes(codes) -> np.ndarray:
 def decode_codes(codes, *, gyro_range: int = 300) -> Burst:
     """Decode data codes whose flag bits were already stripped (see `words_from_codes`)."""
     return decode_burst(words_from_codes(codes), gyro_range=gyro_range)
+
+
+# --- plausibility of a burst (for transports without a checksum) ----------------------
+
+#: The supply band of the data sheet (V) and the margin allowed around it before a burst
+#: without EA is taken for a wrecked one (the IMU's own comparator sets DIAG_STAT bit 0/1,
+#: and with it EA, outside the band; the margin keeps a rail at the edge from being refused).
+SUPPLY_BAND_V = (4.75, 5.25)
+SUPPLY_MARGIN_V = 0.10
+#: Rated ranges (data-sheet Table 1): acc ±18 g, mag ±2.5 gauss. The gyro is not checked:
+#: a hand turns a unit faster than ±300 °/s, and its output then simply saturates at the
+#: ADC's ±409.55 °/s (every code of the 14-bit word is a rate it can report).
+ACC_RANGE_MG = 18000.0
+MAG_RANGE_MG = 2500.0
+#: A reading up to this factor beyond its rated range is accepted without EA (the overrange
+#: flag need not trip exactly at the rated value); beyond it, EA must be set.
+RANGE_MARGIN = 1.05
+#: Temperature accepted at all: the operating range −40..+85 °C with 15 °C to spare.
+TEMP_LIMITS_C = (-55.0, 100.0)
+_UNUSED_12 = 0x3000  # bits 13:12 of the 12-bit words (TEMP, AUX_ADC) carry no data
+
+
+def check_burst(words, *, gyro_range: int = 300) -> str | None:
+    """Why one burst (12 words with flags, `BURST_ORDER`) cannot be what the IMU clocked
+    out, or None if it passes every check. The checks, in order:
+
+    1. ND is the same on all 12 words, and so is EA (one burst is one sample; EA mirrors
+       DIAG_STAT, which is one register);
+    2. each code fits its word: bits 13:12 of the 12-bit TEMP and AUX_ADC words are 0;
+    3. supply within `SUPPLY_BAND_V` ± `SUPPLY_MARGIN_V`, unless EA is set;
+    4. acc and mag within `RANGE_MARGIN` × their rated range (±18 g, ±2.5 gauss), unless
+       EA is set (the IMU flags an overrange in DIAG_STAT, and so sets EA);
+    5. temperature within `TEMP_LIMITS_C` (no flag covers it).
+
+    A burst read shifted by any number of bytes, or taken from another reply, fails one
+    of these with near certainty (check 1 alone passes random data with odds ~1e-6)."""
+    w = np.asarray(words).astype(np.int64).reshape(BURST_WORDS)
+    nd, ea = (w & ND_BIT) != 0, (w & EA_BIT) != 0
+    if nd.any() != nd.all():
+        return f"ND differs between the words of one burst (set on {_names(nd)})"
+    if ea.any() != ea.all():
+        return f"EA differs between the words of one burst (set on {_names(ea)})"
+    for k in (10, 11):
+        if w[k] & _UNUSED_12:
+            return f"{BURST_NAMES[k]} word 0x{int(w[k]):04X} has bits 13:12 set (a 12-bit register)"
+    b = decode_burst(w, gyro_range=gyro_range)
+    flagged = bool(ea[0])
+    lo, hi = SUPPLY_BAND_V
+    if not flagged and not lo - SUPPLY_MARGIN_V <= b.supply_v <= hi + SUPPLY_MARGIN_V:
+        return f"supply {float(b.supply_v):.3f} V outside {lo}..{hi} V with EA clear"
+    if not flagged:
+        for name, v, rng, unit in (("acc", b.acc, ACC_RANGE_MG, "mg"), ("mag", b.mag, MAG_RANGE_MG, "mG")):
+            k = int(np.argmax(np.abs(v)))
+            if abs(v[k]) > RANGE_MARGIN * rng:
+                return f"{name}_{'xyz'[k]} {float(v[k]):.6g} {unit} beyond the ±{rng:g} {unit} range with EA clear"
+    if not TEMP_LIMITS_C[0] <= b.temp_c <= TEMP_LIMITS_C[1]:
+        return f"temperature {float(b.temp_c):.1f} °C outside {TEMP_LIMITS_C[0]:g}..{TEMP_LIMITS_C[1]:g} °C"
+    return None
+
+
+def _names(mask) -> str:
+    return ", ".join(n for n, m in zip(BURST_NAMES, mask) if m)
 
 
 # --- encoding (the emulator's side) ------------------------------------------------------

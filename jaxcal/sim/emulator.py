@@ -22,15 +22,19 @@ with per-sample noise (`jaxcal.sim.simulator.simulate`), gyro rates from the mot
 and noise, then quantised to the LSB and clipped to each register's range
 (`adis16405.encode_burst`).
 
-Faults (`Fault(kind, at, arg)`, `at` = sample index; for usb-iss the burst index):
+Faults (`Fault(kind, at, arg)`, `at` = sample index; for usb-iss the index of the burst
+command, counting every `61 3E 00 …` received, answered well or not):
 
 | kind | bridges | effect |
 |---|---|---|
-| `garbage` | stream, ascii | `arg` random bytes (default 17) before the frame; ascii: a junk line |
-| `drop` | stream, ascii | `arg` bytes (default 5) of the frame are lost; ascii: the line's end, so it merges with the next line (both logged as not intact) |
+| `garbage` | all | `arg` random bytes (default 17) before the frame; ascii: a junk line; usb-iss: before the burst reply, in the same write (the reply is read shifted) |
+| `drop` | all | `arg` bytes (default 5) of the frame are lost; ascii: the line's end, so it merges with the next line (both logged as not intact); usb-iss: the reply's last bytes (a truncated reply) |
 | `crc` | stream | one burst byte flipped after the CRC was computed |
-| `skip` | stream, ascii | `arg` frames (default 1) never sent (the counter still advances) |
+| `skip` | all | `arg` frames (default 1) never sent (the counter still advances); usb-iss: `arg` burst commands get no reply |
 | `ea` | stream, usb-iss | EA set on every word, DIAG_STAT = `arg` (default 0x0001, supply low) |
+| `stray` | usb-iss | `arg` random bytes (default 1) after the burst reply (the reply itself is intact) |
+| `stale` | usb-iss | a stale `FF 00 00` (a late register-read reply) before the burst reply |
+| `fail` | usb-iss | the documented failure reply `00 …` (as long as a good one) instead of the burst |
 | `disconnect` | all | the port closes (after the reader has drained what was sent) |
 | `silence` | all | nothing more is sent or answered; the port stays open |
 
@@ -64,9 +68,9 @@ from ..core import model
 from ..device.bridges import BRIDGES, pack_frame
 
 _JUNK = np.frombuffer(bytes(b for b in range(33, 127) if b not in b",-0123456789"), dtype=np.uint8)
-FAULTS = ("garbage", "drop", "crc", "skip", "ea", "disconnect", "silence")
-_FAULT_BRIDGES = {"garbage": ("stream", "ascii"), "drop": ("stream", "ascii"), "crc": ("stream",),
-                  "skip": ("stream", "ascii"), "ea": ("stream", "usb-iss"),
+FAULTS = ("garbage", "drop", "crc", "skip", "ea", "stray", "stale", "fail", "disconnect", "silence")
+_FAULT_BRIDGES = {"garbage": BRIDGES, "drop": BRIDGES, "crc": ("stream",), "skip": BRIDGES,
+                  "ea": ("stream", "usb-iss"), "stray": ("usb-iss",), "stale": ("usb-iss",), "fail": ("usb-iss",),
                   "disconnect": BRIDGES, "silence": BRIDGES}
 
 # --- the session: what the IMU measures, sample by sample --------------------------------
@@ -320,14 +324,14 @@ class Emulator:
     - `nack`: usb-iss only: answer the set-SPI-mode command with `00 <nack>`.
     - `loop`: start the session again at its end; otherwise the emulator falls silent
       (`at_end='silence'`) or closes the port (`at_end='close'`).
-    - `ascii_sep`, `ascii_unsigned`: the ascii separator, and whether signed words are
-      written as unsigned 14/12-bit codes (16383 = −1).
+    - `ascii_sep`, `ascii_unsigned`, `ascii_eol`: the ascii separator, whether signed words
+      are written as unsigned 14/12-bit codes (16383 = −1), and the line end.
     """
 
     def __init__(self, bridge: str = "stream", session: Session | None = None, *, rate: float | None = None,
                  faults=(), product_id: int = 0x4015, gyro_range: int = 300, nack: int | None = None,
                  loop: bool = False, at_end: str = "silence", seed: int = 0, settle: float = 0.1,
-                 ascii_sep: str = ",", ascii_unsigned: bool = False, iss_firmware: int = 0x08):
+                 ascii_sep: str = ",", ascii_unsigned: bool = False, ascii_eol: str = "\n", iss_firmware: int = 0x08):
         if bridge not in BRIDGES:
             raise ValueError(f"unknown bridge {bridge!r}; choose one of {', '.join(BRIDGES)}")
         if at_end not in ("silence", "close"):
@@ -350,10 +354,12 @@ class Emulator:
         self.settle = settle
         self.ascii_sep = ascii_sep
         self.ascii_unsigned = ascii_unsigned
+        self.ascii_eol = ascii_eol
         self.iss_firmware = iss_firmware
         self.device = SpiDevice(self.session, product_id=product_id, gyro_range=gyro_range)
         self.rng = np.random.default_rng(seed)
         self._merge_next = False
+        self._iss_skip = 0
         self.sent: list[SentFrame] = []
         self.max_lag = 0.0  # paced stream/ascii: the most the sending fell behind schedule (s)
         self.commands: list[bytes] = []
@@ -482,7 +488,7 @@ class Emulator:
         codes = adis.burst_codes(words)
         if self.ascii_unsigned:
             codes = codes & adis.MASKS
-        return (self.ascii_sep.join(str(int(c)) for c in codes) + "\n").encode()
+        return (self.ascii_sep.join(str(int(c)) for c in codes) + self.ascii_eol).encode()
 
     def _frame(self, k: int, index: int, faults: list[Fault]):
         """Bytes for sample `k` (session index `index`) with its faults, and its log entry."""
@@ -608,9 +614,10 @@ class Emulator:
                     break
                 if cmd[:2] == b"\x5a\x02" and reply == b"\xff\x00":
                     mode = cmd[2]
-                if cmd[:1] == b"\x61" and reply[:1] == b"\xff" and cmd[1:3] == b"\x3e\x00":
+                if cmd[:1] == b"\x61" and cmd[1:3] == b"\x3e\x00":
                     bursts += 1
-                self._write_all(reply)
+                if reply:
+                    self._write_all(reply)
             if silent:
                 buf.clear()
 
@@ -635,26 +642,48 @@ class Emulator:
             data = bytes(buf[1:])
             if not 0 < len(data) <= 62 or mode not in (0x90, 0x91, 0x92, 0x93):
                 return buf[:], b"\x00" + bytes(len(data)), None
-            burst = None
-            fault = None
             if data[:2] == b"\x3e\x00":
-                faults = self.faults.get(bursts, [])
-                fault = next((f.kind for f in faults if f.kind in ("disconnect", "silence")), None)
-                if fault:
-                    return buf[:], b"", fault
-                diag = 0
-                for f in faults:
-                    if f.kind == "ea":
-                        diag = 0x0001 if f.arg is None else int(f.arg)
-                n = len(self.session)
-                if bursts >= n and not self.loop:
-                    fault = "silence" if self.at_end == "silence" else "disconnect"
-                    return buf[:], b"", fault
-                burst = self.device.next_sample(bursts % n, diag)
-                self.sent.append(SentFrame(bursts % n, bursts, 0, int(self.device.regs[adis.DIAG_STAT]), burst.copy()))
-            miso = self.device.transfer(data, burst)
-            return buf[:], b"\xff" + miso, None
+                return self._iss_burst(buf, data, bursts)
+            return buf[:], b"\xff" + self.device.transfer(data), None
         return buf[:1], b"\x00\x05", None
+
+    def _iss_burst(self, buf: bytearray, data: bytes, k: int):
+        """The reply to burst command `k` (0, 1, …), with its faults; logged in `sent`."""
+        faults = self.faults.get(k, [])
+        stop = next((f.kind for f in faults if f.kind in ("disconnect", "silence")), None)
+        if stop:
+            return buf[:], b"", stop
+        n = len(self.session)
+        if k >= n and not self.loop:
+            return buf[:], b"", "silence" if self.at_end == "silence" else "disconnect"
+        diag = 0
+        for f in faults:
+            if f.kind == "ea":
+                diag = 0x0001 if f.arg is None else int(f.arg)
+        burst = self.device.next_sample(k % n, diag)
+        reply = b"\xff" + self.device.transfer(data, burst)
+        pre, post, kind = b"", b"", None
+        skip_f = next((f for f in faults if f.kind == "skip"), None)
+        if skip_f is not None:
+            self._iss_skip = 1 if skip_f.arg is None else int(skip_f.arg)
+        for f in faults:
+            if f.kind == "garbage":
+                pre += self.rng.integers(0, 256, 17 if f.arg is None else int(f.arg), dtype=np.uint8).tobytes()
+                kind = "garbage"
+            elif f.kind == "stale":
+                pre, kind = pre + b"\xff\x00\x00", "stale"
+            elif f.kind == "stray":
+                post += self.rng.integers(0, 256, 1 if f.arg is None else int(f.arg), dtype=np.uint8).tobytes()
+            elif f.kind == "drop":
+                reply, kind = reply[:-(5 if f.arg is None else int(f.arg))], "drop"
+            elif f.kind == "fail":
+                reply, kind = b"\x00" + bytes(len(data)), "fail"
+        if self._iss_skip:
+            self._iss_skip -= 1
+            pre, reply, post, kind = b"", b"", b"", "skip"
+        self.sent.append(SentFrame(k % n, k, 0, int(self.device.regs[adis.DIAG_STAT]), burst.copy(),
+                                   kind is None, kind))
+        return buf[:], pre + reply + post, None
 
 
 # --- command line ------------------------------------------------------------------------
