@@ -197,3 +197,93 @@ def test_encode_is_the_inverse_of_decode():
     c = adis.decode_burst(w).codes
     assert c[1:3].tolist() == [8191, -8192] and c[4:6].tolist() == [8191, -8192] and c[11] == 4095
     assert (w & EA).all() and not (w & ND).any()
+
+
+# --- strict code forms (the ascii bridge) ------------------------------------------------
+
+@pytest.mark.parametrize("form, slot, code, ok", [
+    ("signed", "gyro_x", -8192, True), ("signed", "gyro_x", 8191, True), ("signed", "gyro_x", 9000, False),
+    ("signed", "gyro_x", 16383, False), ("signed", "temp", -2048, True), ("signed", "temp", 2048, False),
+    ("signed", "supply", 16383, True), ("signed", "supply", -1, False), ("signed", "aux", 4096, False),
+    ("unsigned", "gyro_x", 16383, True), ("unsigned", "gyro_x", -1, False), ("unsigned", "temp", 4095, True),
+    ("unsigned", "temp", -5, False), ("unsigned", "supply", 16384, False),
+    ("either", "gyro_x", 9000, True), ("either", "gyro_x", -8192, True), ("either", "gyro_x", -8193, False)])
+def test_code_forms(form, slot, code, ok):
+    codes = np.zeros(12, dtype=np.int64)
+    codes[adis.BURST_NAMES.index(slot)] = code
+    if ok:
+        w = adis.words_from_codes(codes, form)
+        assert adis.burst_codes(w)[adis.BURST_NAMES.index(slot)] == (
+            adis.sign_extend(code & adis.MASKS[adis.BURST_NAMES.index(slot)], adis.BITS[adis.BURST_NAMES.index(slot)])
+            if adis.SIGNED[adis.BURST_NAMES.index(slot)] else code)
+    else:
+        with pytest.raises(ValueError, match=f"{slot} code {code} is outside the .*range"):
+            adis.words_from_codes(codes, form)
+
+
+def test_code_form_must_be_known():
+    with pytest.raises(ValueError, match="form must be one of either, signed, unsigned"):
+        adis.words_from_codes(np.zeros(12, dtype=np.int64), "hex")
+
+
+# --- plausibility of a burst (the usb-iss bridge) ----------------------------------------
+
+def _good(**kw):
+    args = dict(supply_v=5.0, gyro=[1.0, -2.0, 3.0], acc=[10.0, -20.0, -1000.0], mag=[100.0, -50.0, 400.0],
+                temp_c=25.0, aux_v=0.1)
+    args.update(kw)
+    return adis.encode_burst(**args)
+
+
+def test_check_burst_accepts_real_bursts_with_or_without_nd_and_ea():
+    assert adis.check_burst(_good()) is None
+    assert adis.check_burst(_good(nd=False)) is None  # polled faster than the IMU samples
+    assert adis.check_burst(_good(ea=True)) is None
+    assert adis.check_burst(_good(gyro=[409.0, -409.0, 0.0])) is None  # the gyro saturates, it is not refused
+
+
+@pytest.mark.parametrize("kw, ea, reason", [
+    (dict(supply_v=4.6), False, "supply 4.599 V outside 4.75..5.25 V"), (dict(supply_v=5.4), False, "supply 5.399 V"),
+    (dict(acc=[0.0, 19000.0, 0.0]), False, "acc_y 19001 mg beyond the ±18000 mg range"), (dict(mag=[0.0, 0.0, -2700.0]), False, "mag_z -2700"),
+    (dict(temp_c=-60.0), False, "temperature -60"), (dict(temp_c=-60.0), True, "temperature -60")])
+def test_check_burst_refuses_values_out_of_their_band(kw, ea, reason):
+    assert reason in adis.check_burst(_good(ea=ea, **kw))
+
+
+@pytest.mark.parametrize("kw", [dict(supply_v=4.6), dict(acc=[0.0, 19000.0, 0.0]), dict(mag=[0.0, 0.0, -2700.0])])
+def test_check_burst_takes_flagged_out_of_band_values(kw):
+    # with EA set the IMU says so itself (DIAG_STAT supply or overrange flag)
+    assert adis.check_burst(_good(ea=True, **kw)) is None
+
+
+def test_check_burst_edges_of_the_bands():
+    assert adis.check_burst(_good(supply_v=4.66)) is None and adis.check_burst(_good(supply_v=5.34)) is None
+    assert adis.check_burst(_good(acc=[18890.0, 0, 0])) is None and adis.check_burst(_good(mag=[2620.0, 0, 0])) is None
+
+
+def test_check_burst_refuses_mixed_flags_and_bits_outside_a_12_bit_word():
+    w = _good()
+    w[5] ^= adis.ND_BIT  # clear it on XACCL only
+    assert adis.check_burst(w).startswith("ND differs between the words of one burst (set on supply, gyro_x")
+    w = _good(ea=True)
+    w[0] ^= adis.EA_BIT
+    assert adis.check_burst(w).startswith("EA differs")
+    for k in (10, 11):
+        w = _good()
+        w[k] = w[k] | 0x1000
+        assert "bits 13:12 set (a 12-bit register)" in adis.check_burst(w)
+
+
+def test_check_burst_refuses_every_shift_of_a_reply():
+    """A USB-ISS reply (FF, 2 don't-care bytes, 24 burst bytes) read from 1..26 bytes too
+    early or too late, over many real bursts (the emulator's session): never accepted."""
+    from _emulator_helpers import session
+
+    words = session().words()[::7]
+    stream = b"".join(b"\xff\x00\x00" + w.astype(">u2").tobytes() for w in words)
+    n = 27
+    for shift in range(1, n):
+        for k in range(len(words) - 1):
+            start = k * n + shift
+            burst = adis.words_from_bytes(stream[start + 3:start + n])[0]
+            assert adis.check_burst(burst) is not None, (shift, k)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from _emulator_helpers import assert_matches_sent, read_record, session
 
+from jaxcal import errors as jaxcal_errors
 from jaxcal.device import adis16405 as adis
 from jaxcal.device.bridges import (SYNC, BridgeError, FrameParser, PortVanished, Stats, StreamBridge, crc16, open_port,
                             pack_frame, parse_ascii_line)
@@ -125,6 +126,87 @@ def test_ascii_lines(line, codes):
                                   b"1.5,0,0,0,0,0,0,0,0,0,0,0"])
 def test_ascii_bad_lines(line):
     assert parse_ascii_line(line) is None
+
+
+SIGNED_LINE = [2068, -1206, 20, -20, 0, 0, -300, 200, -200, 900, 0, 0]
+
+
+@pytest.mark.parametrize("line", [b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0\r",  # CR LF: the CR stays
+                                  b"2068\t-1206\t20\t-20\t0\t0\t-300\t200\t-200\t900\t0\t0",
+                                  b"2068 , -1206 ,20, -20 0 0 -300 200,-200 900 0 0",  # comma or blanks, per gap
+                                  b"02068,-1206,020,-20,-0,0,-300,200,-200,900,000000,0"])  # leading zeros, -0
+def test_ascii_grammar_accepts(line):
+    assert adis.burst_codes(parse_ascii_line(line)).tolist() == SIGNED_LINE
+
+
+@pytest.mark.parametrize("line", [
+    b"20_68,-1206,20,-20,0,0,-300,200,-200,900,0,0",  # int() takes underscores; the grammar does not
+    b"2068,+1206,20,-20,0,0,-300,200,-200,900,0,0",  # no plus sign
+    b"2068,,-1206,20,-20,0,0,-300,200,-200,900,0,0",  # an empty field
+    b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0,",  # a trailing separator
+    b"0x814,-1206,20,-20,0,0,-300,200,-200,900,0,0",  # decimal only
+    "2068,-1206,20,-20,0,0,-300,200,-200,900,0,\u0663".encode(),  # an Arabic-Indic digit (int() takes it)
+    b"2068,-1206,20,-20,0,0\r-300,200,-200,900,0,0",  # a bare CR is no line end
+    b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0\r\r",
+    b"2068;-1206;20;-20;0;0;-300;200;-200;900;0;0",  # only commas and blanks separate
+    b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0000000",  # at most 6 digits
+    b"2068,9000,20,-20,0,0,-300,200,-200,900,0,0",  # 9000 on a signed word: not -369.2 deg/s
+    b"2068,-1206,20,-20,0,0,-300,200,-200,900,2048,0",  # TEMP is 12-bit signed
+    b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,4096",  # AUX_ADC is 12-bit unsigned
+])
+def test_ascii_grammar_refuses(line):
+    assert parse_ascii_line(line) is None
+
+
+def test_ascii_unsigned_codes_are_strict_too():
+    assert parse_ascii_line(b"2068,16383,0,0,0,0,0,0,0,0,4095,0", "unsigned") is not None
+    assert adis.burst_codes(parse_ascii_line(b"2068,16383,0,0,0,0,0,0,0,0,4095,0", "unsigned"))[[1, 10]].tolist() \
+        == [-1, -1]
+    assert parse_ascii_line(b"2068,-1,0,0,0,0,0,0,0,0,0,0", "unsigned") is None  # no negative raw code
+    assert parse_ascii_line(b"2068,16384,0,0,0,0,0,0,0,0,0,0", "unsigned") is None
+
+
+def test_ascii_bridge_blank_lines_crlf_and_bad_lines_counted():
+    """Over loop://: blank lines (also CR-only) are skipped uncounted; CR LF is a line end;
+    each refused line is one bad line."""
+    from jaxcal.device.bridges import AsciiBridge
+
+    good = b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0"
+    data = (b"\n \t\n\r\n" + good + b"\r\n" + b"20_68,1,2,3,4,5,6,7,8,9,10,11\n" + good + b"\n"
+            + b"2068,9000,20,-20,0,0,-300,200,-200,900,0,0\r\n" + good + b"\n")
+    with AsciiBridge("loop://", timeout=0.5) as br:
+        br.ser.write(data)
+        got = []
+        while len(got) < 3:
+            got += adis.burst_codes(br.read().words).tolist()
+        assert got == [SIGNED_LINE] * 3 and br.stats.bad_lines == 2 and br.stats.samples == 3
+
+
+def test_ascii_bridge_codes_must_be_known():
+    from jaxcal.device.bridges import AsciiBridge
+
+    with pytest.raises(jaxcal_errors.InputError, match="--ascii-codes must be signed or unsigned"):
+        AsciiBridge("loop://", codes="hex")
+
+
+def test_ascii_end_to_end_crlf(run_cli, tmp_path):
+    with Emulator("ascii", session(), ascii_eol="\r\n", faults=["garbage@30=5"]) as emu:
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 100)
+    assert code == 0, err
+    assert_matches_sent(read_record(path), emu.intact()[:100])
+    assert "100 samples, 1 bad lines" in out
+
+
+def test_ascii_unsigned_codes_refused_by_default(run_cli, tmp_path):
+    """A firmware that prints raw codes, recorded without --ascii-codes unsigned: every line
+    holds a negative value written as 8192..16383 (z points down), so every line is refused
+    and counted, none decoded to a wrong sign, and the recording stops on silence."""
+    with Emulator("ascii", session(), ascii_unsigned=True) as emu:
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 20, "--timeout", 0.5)
+    assert code == 2 and "no valid line from the ascii bridge" in err
+    assert len(read_record(path)["t"]) == 0
+    assert all((adis.burst_codes(f.words) < 0).any() for f in emu.sent)
+    assert f"0 samples, {len(emu.sent)} bad lines" in out
 
 
 # --- ports -------------------------------------------------------------------------------

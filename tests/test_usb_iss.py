@@ -1,0 +1,145 @@
+"""The USB-ISS bridge against a misbehaving adapter (issue 16), on the emulator over a real
+pseudo-terminal: each fault of the issue on its own, several in one recording, and retries
+running out. What must hold every time: every intact burst the emulator served is recorded,
+in order, and nothing else (no row from a shifted or wrecked reply); the summary's counters
+equal the faults injected."""
+
+import numpy as np
+import pytest
+from _emulator_helpers import assert_matches_sent, read_record, session
+
+from jaxcal.device import adis16405 as adis
+from jaxcal.device.bridges import ISS_MAX_WAIT, ISS_TRIES, UsbIssBridge
+from jaxcal.sim.emulator import Emulator
+
+BURST = bytes([0x61, 0x3E, 0x00]) + bytes(24)
+COUNT = 200
+
+
+def _record(run_cli, tmp_path, faults, count=COUNT, timeout=0.6):
+    out = tmp_path / "rec.csv"
+    with Emulator("usb-iss", session(), faults=faults) as emu:
+        code, stdout, stderr = run_cli("record", "--port", emu.path, "--bridge", "usb-iss", "--out", out,
+                                       "--count", count, "--timeout", timeout)
+    assert emu.error is None
+    return code, stdout, stderr, read_record(out), emu
+
+
+def _counters(retries, rejected, missing, stray):
+    return (f"{retries} retries ({rejected} rejected replies, {missing} missing replies), "
+            f"{stray} stray bytes")
+
+
+# (fault, the bursts it wrecks, retries, rejected replies, missing replies, stray bytes)
+FAULTS = [
+    ("stray@40", [], 0, 0, 0, 1),  # one stray byte after reply 40: cleared before command 41
+    ("stray@40=9", [], 0, 0, 0, 9),
+    ("stale@40", [40], 1, 1, 0, 3),  # FF 00 00 ahead of reply 40: read shifted, rejected, 3 bytes left over
+    ("garbage@40=7", [40], 1, 1, 0, 7),  # 7 garbage bytes ahead of reply 40
+    ("drop@40", [40], 1, 1, 0, 0),  # a truncated reply (5 bytes short)
+    ("skip@40", [40], 1, 0, 1, 0),  # no reply at all
+    ("fail@40", [40], 1, 1, 0, 0),  # the documented failure reply 00 …
+]
+
+
+@pytest.mark.parametrize("fault, wrecked, retries, rejected, missing, stray", FAULTS,
+                         ids=[f[0] for f in FAULTS])
+def test_each_fault_alone_loses_only_the_wrecked_burst(run_cli, tmp_path, fault, wrecked, retries, rejected,
+                                                       missing, stray):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, [fault])
+    assert code == 0, err
+    assert [f.index for f in emu.sent if not f.intact] == wrecked
+    assert_matches_sent(rec, emu.intact()[:COUNT])  # every intact burst, in order, and nothing else
+    assert f"{COUNT} samples, 0 EA events, {_counters(retries, rejected, missing, stray)}" in out
+    # the burst was sent again once for each retry, right after the wrecked one
+    assert sum(c == BURST for c in emu.commands) == COUNT + retries
+    np.testing.assert_array_equal(rec["seq"], np.arange(COUNT))
+
+
+def test_the_shifted_reply_of_the_issue_is_not_recorded(run_cli, tmp_path):
+    """A stale FF 00 00 ahead of a reply: the old reader recorded the shifted bytes (supply
+    0.33 V, 25 g). Every recorded row is physical."""
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["stale@40", "stale@41"])
+    assert code == 0, err
+    assert (np.abs(rec["supply_v"] - 5.0) < 0.05).all()
+    assert (np.abs(np.column_stack([rec["acc_x"], rec["acc_y"], rec["acc_z"]])) < 1100).all()
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert _counters(2, 2, 0, 6) in out
+
+
+def test_every_fault_in_one_recording_counted_exactly(run_cli, tmp_path):
+    faults = ["stray@20=5", "stale@40", "garbage@60=7", "drop@80=3", "skip@100", "fail@120", "ea@140=0x0010",
+              "stray@141", "fail@160", "fail@161"]  # two in a row: the third try succeeds
+    code, out, err, rec, emu = _record(run_cli, tmp_path, faults)
+    assert code == 0, err
+    assert [f.index for f in emu.sent if not f.intact] == [40, 60, 80, 100, 120, 160, 161]
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert f"{COUNT} samples, 1 EA events, {_counters(7, 6, 1, 5 + 3 + 7 + 1)}" in out
+    row = np.flatnonzero(rec["ea"])
+    assert len(row) == 1 and rec["diag"][row[0]] == 0x0010  # DIAG_STAT read after the EA burst
+
+
+def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["fail@40", "stale@41", "skip@42"])
+    assert code == 2
+    assert len(err.strip().splitlines()) == 1
+    assert f"no valid reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) in 3 tries" in err
+    assert "try 1: failure reply 00 00 00 00 … (the adapter could not do the transfer)" in err
+    assert "try 2: burst " in err and "ND differs between the words of one burst" in err
+    assert "try 3: no reply within 0.2 s" in err
+    assert "SPI mode" not in err  # the old message blamed the adapter's mode
+    assert "holds the 40 samples received before that" in err
+    assert_matches_sent(rec, emu.sent[:40])
+    assert "recorded 40 samples" in out and _counters(2, 2, 1, 3) in out
+
+
+def test_failure_replies_running_out(run_cli, tmp_path):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["fail@10", "fail@11", "fail@12"])
+    assert code == 2
+    assert err.count("failure reply 00") == 3 and "holds the 10 samples" in err
+    assert_matches_sent(rec, emu.sent[:10])
+
+
+def test_missing_replies_running_out_is_silence_with_the_time_it_took(run_cli, tmp_path):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@30=3"])
+    assert code == 2
+    assert (f"no reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) within 0.6 s "
+            f"(3 tries of 0.2 s)") in err
+    assert_matches_sent(rec, emu.sent[:30])
+    assert _counters(2, 0, 3, 0) in out
+
+
+def test_a_missing_reply_within_the_tries_is_recovered(run_cli, tmp_path):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@30=2"])
+    assert code == 0, err
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert _counters(2, 0, 2, 0) in out
+
+
+def test_wait_per_try_follows_the_timeout():
+    assert ISS_TRIES == 3 and ISS_MAX_WAIT == 1.0
+    assert UsbIssBridge("loop://", timeout=0.6).wait == pytest.approx(0.2)
+    assert UsbIssBridge("loop://", timeout=2.0).wait == pytest.approx(2 / 3)
+    assert UsbIssBridge("loop://", timeout=30).wait == 1.0
+
+
+def test_input_is_cleared_before_every_command(run_cli, tmp_path):
+    """Bytes that arrive between two exchanges are read and counted before the next command
+    is sent: a USB-ISS that echoes garbage after every reply still records every burst."""
+    faults = [f"stray@{k}=2" for k in range(0, COUNT, 10)]
+    code, out, err, rec, emu = _record(run_cli, tmp_path, faults)
+    assert code == 0, err
+    assert_matches_sent(rec, emu.sent[:COUNT])
+    assert _counters(0, 0, 0, 2 * len(faults)) in out
+
+
+def test_emulator_refuses_a_fault_of_another_bridge():
+    with pytest.raises(ValueError, match="fault 'crc' does not apply to the usb-iss bridge"):
+        Emulator("usb-iss", session(), faults=["crc@3"])
+    with pytest.raises(ValueError, match="fault 'stale' does not apply to the stream bridge"):
+        Emulator("stream", session(), faults=["stale@3"])
+
+
+def test_check_burst_passes_every_emulated_burst():
+    w = session().words()
+    assert all(adis.check_burst(x) is None for x in w)
