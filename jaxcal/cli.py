@@ -25,7 +25,9 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The parser; with `only`, the options of that command alone are built (another
+    command's `add_arguments` may import JAX for its choices: issue 16)."""
     parser = _Parser(prog="jaxcal", description="Calibrate tri-axial magnetometers and accelerometers; tilt-compensated heading.")
     from . import __version__
 
@@ -36,7 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
         mod = importlib.import_module(f"jaxcal._cli.{name}")
         p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP),
                            formatter_class=getattr(mod, "FORMATTER", argparse.HelpFormatter))
-        mod.add_arguments(p)
+        if only in (None, name):
+            mod.add_arguments(p)
         p.set_defaults(_run=mod.run, _uses_jax=getattr(mod, "USES_JAX", True))
     return parser
 
@@ -60,7 +63,7 @@ def _glue_axis_values(argv: list[str]) -> list[str]:
 
 def main(argv=None) -> int:
     argv = _glue_axis_values(list(sys.argv[1:] if argv is None else argv))
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv[0] if argv and argv[0] in COMMANDS else None).parse_args(argv)
     if args._uses_jax:  # record and segment load no JAX at all (issue 16)
         from ._config import enable_compilation_cache
 

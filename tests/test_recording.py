@@ -409,3 +409,63 @@ def test_emulator_session_has_the_protocol_positions(protocol, n):
 
     s = emulator.make_session(protocol=protocol, hold=5, move=2)
     assert len(np.unique(s.position[s.position >= 0])) == n
+
+
+# --- start-up without JAX, exit codes, help (issue 16) -----------------------------------
+
+_NO_JAX_CHILD = ("import sys; from jaxcal.cli import main; code = main(sys.argv[1:]); "
+                 "print('loaded:', sorted(m for m in ('jax', 'jaxlib', 'optimistix', 'emcee') if m in sys.modules)); "
+                 "sys.exit(code)")
+
+
+def test_record_loads_no_jax(tmp_path):
+    out = tmp_path / "rec.csv"
+    with Emulator("usb-iss", session()) as emu:
+        proc = subprocess.run([sys.executable, "-c", _NO_JAX_CHILD, "record", "--port", emu.path, "--bridge", "usb-iss",
+                               "--out", str(out), "--count", "50"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "loaded: []" in proc.stdout
+    assert_matches_sent(read_record(out), emu.sent[:50])
+
+
+def test_segment_loads_no_jax(tmp_path):
+    rec = tmp_path / "rec.csv"
+    _write_recording(rec, session())
+    proc = subprocess.run([sys.executable, "-c", _NO_JAX_CHILD, "segment", str(rec), "--out", str(tmp_path / "p.csv")],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "found 36 still intervals" in proc.stdout and "loaded: []" in proc.stdout
+
+
+def test_the_no_jax_check_can_fail(tmp_path):
+    # the same child, on a command that does load JAX, reports it
+    proc = subprocess.run([sys.executable, "-c", _NO_JAX_CHILD, "simulate", "--sensor", "acc", "--seed", "1",
+                           "--out", str(tmp_path / "a.csv")], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert "'jax'" in proc.stdout.splitlines()[-1]
+
+
+def test_an_unexpected_error_exits_1_with_a_traceback(tmp_path):
+    """Exit code 1 is a bug (an exception jaxcal did not expect), never bad input."""
+    child = ("import sys; import jaxcal.device.recording as r; "
+             "r.record = lambda *a, **k: 1 / 0; "
+             "from jaxcal.cli import main; sys.exit(main(sys.argv[1:]))")
+    with Emulator("stream", session()) as emu:
+        proc = subprocess.run([sys.executable, "-c", child, "record", "--port", emu.path, "--bridge", "stream",
+                               "--out", str(tmp_path / "r.csv"), "--count", "5"], capture_output=True, text=True,
+                              timeout=120)
+    assert proc.returncode == 1
+    assert "Traceback" in proc.stderr and "ZeroDivisionError" in proc.stderr
+
+
+def test_record_help_states_the_rules(run_cli):
+    code, out, err = run_cli("record", "--help")
+    assert code == 0
+    for text in ("Exit codes: 0 stopped by --count/--duration; 1 an unexpected internal error",
+                 "2 bad arguments, or the bridge failed", "130 Ctrl-C",
+                 "bit k = word k\nin burst order (bit 0 SUPPLY, 1-3 X/Y/ZGYRO",
+                 "at most 3 tries, each waiting\nmin(1 s, timeout/3)",
+                 "d = (seq - previous) mod 65536, d = 1 is the next frame, 2..32768 a gap of d-1, and 0 or\n>= 32769 a bridge restart",
+                 "LF or CR LF line ends; blank lines skipped; no underscores",
+                 "seq starts at the first frame's own\ncounter"):
+        assert text in out, text
