@@ -143,3 +143,24 @@ def test_emulator_refuses_a_fault_of_another_bridge():
 def test_check_burst_passes_every_emulated_burst():
     w = session().words()
     assert all(adis.check_burst(x) is None for x in w)
+
+
+@pytest.mark.parametrize("fails", [1, 2])
+def test_a_failed_diag_stat_read_is_retried_as_a_pair(run_cli, tmp_path, fails):
+    """DIAG_STAT after an EA burst: a failure reply to its first transfer is retried with
+    both transfers (the second alone would answer for address 0x00), and the value kept is
+    the register's."""
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["ea@50=0x0011", f"regfail@50={fails}"])
+    assert code == 0, err
+    assert_matches_sent(rec, emu.sent[:COUNT])
+    assert rec["diag"][50] == 0x0011 and np.count_nonzero(rec["diag"]) == 1
+    k = [i for i, c in enumerate(emu.commands) if c == BURST][50]
+    assert emu.commands[k + 1:k + 4 + fails] == [b"\x61\x3c\x00"] * (fails + 1) + [b"\x61\x00\x00", BURST]
+    assert f"1 EA events, {_counters(fails, fails, 0, 0)}" in out
+
+
+def test_register_reads_running_out(run_cli, tmp_path):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["ea@50", "regfail@50=3"])
+    assert code == 2
+    assert f"no valid reply from the USB-ISS on {emu.path} to 61 3C 00, 61 00 00 (read register 0x3C) in 3 tries" in err
+    assert "holds the 50 samples received before that" in err  # the EA burst without its DIAG_STAT is not written

@@ -63,6 +63,10 @@ class _Rejected(Exception):
     """A reply that failed a check; the message says which."""
 
 
+class _Missing(Exception):
+    """No reply within the wait."""
+
+
 class _Refused(Exception):
     """A definite answer that says no (a NACK): not retried."""
 
@@ -136,32 +140,38 @@ class UsbIssBridge(Bridge):
                 break
         return bytes(reply)
 
-    # -- one exchange, checked and retried
-    def _exchange(self, cmd: bytes, n_reply: int, what: str, check):
-        """Send `cmd` and return `check(reply)` for the first reply that passes it (see the
-        module docstring: rules 1–5). `check` raises `_Rejected` or `_Refused`."""
+    # -- one exchange, checked; and retries
+    def _attempt(self, cmd: bytes, n_reply: int, check):
+        """Send `cmd` once and return `check(reply)` (rules 1–4 of the module docstring);
+        raises `_Missing` or `_Rejected` (counted, input drained), or `_Refused`."""
+        self._clear_input()
+        self._port_call(self.ser.write, cmd)
+        reply = self._collect(n_reply)
+        if not reply:
+            self.stats.missed_replies += 1
+            raise _Missing(f"no reply within {self.wait:g} s")
+        try:
+            if len(reply) < n_reply and reply[:1] != b"\x00":
+                raise _Rejected(f"truncated reply {_hex(reply)} ({len(reply)} of {n_reply} bytes)")
+            return check(reply)
+        except _Rejected:
+            self.stats.rejected_replies += 1
+            self._drain()
+            raise
+
+    def _retry(self, label: str, fn):
+        """`fn()` until it returns, at most `ISS_TRIES` times (rule 5); `label` names the
+        command in the message when the tries run out."""
         reasons = []
         for attempt in range(ISS_TRIES):
             if attempt:
                 self.stats.retries += 1
-            self._clear_input()
-            self._port_call(self.ser.write, cmd)
-            reply = self._collect(n_reply)
-            if not reply:
-                self.stats.missed_replies += 1
-                reasons.append(f"no reply within {self.wait:g} s")
-                continue
             try:
-                if len(reply) < n_reply and reply[:1] != b"\x00":
-                    raise _Rejected(f"truncated reply {_hex(reply)} ({len(reply)} of {n_reply} bytes)")
-                return check(reply)
-            except _Rejected as e:
-                self.stats.rejected_replies += 1
+                return fn()
+            except (_Missing, _Rejected) as e:
                 reasons.append(str(e))
-                self._drain()
             except _Refused as e:
                 raise BridgeError(str(e)) from None
-        label = f"{_hex(cmd)} ({what})"
         if all(r.startswith("no reply") for r in reasons):
             raise Silence(f"no reply from the USB-ISS on {self.port} to {label} within {self.timeout:g} s "
                           f"({ISS_TRIES} tries of {self.wait:g} s); check that --port is the USB-ISS "
@@ -169,6 +179,10 @@ class UsbIssBridge(Bridge):
         tries = "; ".join(f"try {k + 1}: {r}" for k, r in enumerate(reasons))
         raise BadReplies(f"no valid reply from the USB-ISS on {self.port} to {label} in {ISS_TRIES} tries ({tries}); "
                          f"check the USB cable and the wiring and power of the IMU, then unplug and replug the adapter")
+
+    def _exchange(self, cmd: bytes, n_reply: int, what: str, check):
+        """One command, checked and retried: `check(reply)` of the first reply that passes."""
+        return self._retry(f"{_hex(cmd)} ({what})", lambda: self._attempt(cmd, n_reply, check))
 
     def _check_transfer(self, n: int):
         def check(reply: bytes) -> bytes:
@@ -194,17 +208,26 @@ class UsbIssBridge(Bridge):
 
         self._exchange(cmd, 2, "set SPI mode 3", check)
 
-    def transfer(self, data: bytes, what: str = "SPI transfer") -> bytes:
-        """One SPI transfer with CS held low (`61 d1 … dn`); returns the n bytes read."""
+    def _transfer_once(self, data: bytes) -> bytes:
         if not 0 < len(data) <= ISS_MAX_TRANSFER:
             raise ValueError(f"a USB-ISS transfer is 1..{ISS_MAX_TRANSFER} bytes, got {len(data)}")
-        return self._exchange(b"\x61" + data, len(data) + 1, what, self._check_transfer(len(data)))
+        return self._attempt(b"\x61" + data, len(data) + 1, self._check_transfer(len(data)))
+
+    def transfer(self, data: bytes, what: str = "SPI transfer") -> bytes:
+        """One SPI transfer with CS held low (`61 d1 … dn`), checked and retried; returns
+        the n bytes read."""
+        return self._retry(f"{_hex(bytes([0x61]) + data)} ({what})", lambda: self._transfer_once(data))
 
     def read_register(self, addr: int) -> int:
-        """A 16-bit register: `61 addr 00`, then `61 00 00` whose reply holds the value."""
-        self.transfer(bytes([addr, 0x00]), f"read register 0x{addr:02X}")
-        r = self.transfer(b"\x00\x00", f"read register 0x{addr:02X}, second frame")
-        return r[0] << 8 | r[1]
+        """A 16-bit register: `61 addr 00`, then `61 00 00` whose reply holds the value.
+        The two are retried together: the second alone would answer for address 0x00.
+        (DIAG_STAT clears on read: after a retry it may read 0 although EA was set.)"""
+        def once():
+            self._transfer_once(bytes([addr, 0x00]))
+            r = self._transfer_once(b"\x00\x00")
+            return r[0] << 8 | r[1]
+
+        return self._retry(f"61 {addr:02X} 00, 61 00 00 (read register 0x{addr:02X})", once)
 
     def write_register(self, addr: int, value: int, *, both_bytes: bool = True):
         """Write the low byte at `addr` and (if `both_bytes`) the high byte at `addr + 1`."""

@@ -35,6 +35,7 @@ command, counting every `61 3E 00 …` received, answered well or not):
 | `stray` | usb-iss | `arg` random bytes (default 1) after the burst reply (the reply itself is intact) |
 | `stale` | usb-iss | a stale `FF 00 00` (a late register-read reply) before the burst reply |
 | `fail` | usb-iss | the documented failure reply `00 …` (as long as a good one) instead of the burst |
+| `regfail` | usb-iss | the next `arg` (default 1) register transfers after the burst (e.g. its DIAG_STAT read) get `00 …`; the IMU never sees them |
 | `disconnect` | all | the port closes (after the reader has drained what was sent) |
 | `silence` | all | nothing more is sent or answered; the port stays open |
 
@@ -68,9 +69,10 @@ from ..core import model
 from ..device.bridges import BRIDGES, pack_frame
 
 _JUNK = np.frombuffer(bytes(b for b in range(33, 127) if b not in b",-0123456789"), dtype=np.uint8)
-FAULTS = ("garbage", "drop", "crc", "skip", "ea", "stray", "stale", "fail", "disconnect", "silence")
+FAULTS = ("garbage", "drop", "crc", "skip", "ea", "stray", "stale", "fail", "regfail", "disconnect", "silence")
 _FAULT_BRIDGES = {"garbage": BRIDGES, "drop": BRIDGES, "crc": ("stream",), "skip": BRIDGES,
                   "ea": ("stream", "usb-iss"), "stray": ("usb-iss",), "stale": ("usb-iss",), "fail": ("usb-iss",),
+                  "regfail": ("usb-iss",),
                   "disconnect": BRIDGES, "silence": BRIDGES}
 
 # --- the session: what the IMU measures, sample by sample --------------------------------
@@ -360,6 +362,7 @@ class Emulator:
         self.rng = np.random.default_rng(seed)
         self._merge_next = False
         self._iss_skip = 0
+        self._reg_fail = 0
         self.sent: list[SentFrame] = []
         self.max_lag = 0.0  # paced stream/ascii: the most the sending fell behind schedule (s)
         self.commands: list[bytes] = []
@@ -644,6 +647,9 @@ class Emulator:
                 return buf[:], b"\x00" + bytes(len(data)), None
             if data[:2] == b"\x3e\x00":
                 return self._iss_burst(buf, data, bursts)
+            if self._reg_fail:  # the adapter fails the transfer: the IMU is not clocked
+                self._reg_fail -= 1
+                return buf[:], b"\x00" + bytes(len(data)), None
             return buf[:], b"\xff" + self.device.transfer(data), None
         return buf[:1], b"\x00\x05", None
 
@@ -666,6 +672,9 @@ class Emulator:
         skip_f = next((f for f in faults if f.kind == "skip"), None)
         if skip_f is not None:
             self._iss_skip = 1 if skip_f.arg is None else int(skip_f.arg)
+        reg_f = next((f for f in faults if f.kind == "regfail"), None)
+        if reg_f is not None:
+            self._reg_fail = 1 if reg_f.arg is None else int(reg_f.arg)
         for f in faults:
             if f.kind == "garbage":
                 pre += self.rng.integers(0, 256, 17 if f.arg is None else int(f.arg), dtype=np.uint8).tobytes()
