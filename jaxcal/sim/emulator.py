@@ -6,16 +6,17 @@ like any serial port, through pyserial. It plays one of the three bridges of
 
 - `usb-iss`: a Devantech USB-ISS with an ADIS16405 on its SPI bus. It answers `5A 01`
   (version), `5A 02 <mode> <divisor>` (ACK, or a NACK on request), and `61 …` SPI transfers,
-  which go to a register-level model of the IMU: reads answer one 16-bit frame late (also
+  which go to a register-level model of the IMU (`jaxcal.sim.spi.SpiDevice`): reads answer one 16-bit frame late (also
   across chip-select cycles), writes set one byte, `3E 00` as the first frame of a
   transfer starts a burst of 12 words, DIAG_STAT clears on read, and every burst delivers
   the next sample of the session (as if the IMU sampled faster than it is polled).
-- `stream`: a microcontroller sending jaxcal stream frames (see `jaxcal.device.bridges`), paced
+- `stream`: a microcontroller sending jaxcal stream frames (see `jaxcal.device.stream`), paced
   at `rate` samples/s or as fast as the reader takes them (`rate=None`; the pty's flow
   control then blocks the sender, so nothing is lost).
 - `ascii`: the same as lines of 12 integers.
 
-What it sends comes from the simulator (`make_session`): the attitudes of a calibration
+What it sends comes from the simulator (`jaxcal.sim.session.make_session`, also importable
+from here): the attitudes of a calibration
 protocol, held still for `hold` samples each and joined by smooth rotations of `move`
 samples, turned into raw accelerometer and magnetometer readings through the inverse SEM
 with per-sample noise (`jaxcal.sim.simulator.simulate`), gyro rates from the motion plus bias
@@ -52,7 +53,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import fcntl
-import math
 import os
 import select
 import struct
@@ -65,8 +65,9 @@ import tty
 import numpy as np
 
 from ..device import adis16405 as adis
-from ..core import model
 from ..device.bridges import BRIDGES, pack_frame
+from .session import Session, make_session  # noqa: F401  (part of this module's interface)
+from .spi import SpiDevice  # noqa: F401
 
 _JUNK = np.frombuffer(bytes(b for b in range(33, 127) if b not in b",-0123456789"), dtype=np.uint8)
 FAULTS = ("garbage", "drop", "crc", "skip", "ea", "stray", "stale", "fail", "regfail", "disconnect", "silence")
@@ -74,207 +75,6 @@ _FAULT_BRIDGES = {"garbage": BRIDGES, "drop": BRIDGES, "crc": ("stream",), "skip
                   "ea": ("stream", "usb-iss"), "stray": ("usb-iss",), "stale": ("usb-iss",), "fail": ("usb-iss",),
                   "regfail": ("usb-iss",),
                   "disconnect": BRIDGES, "silence": BRIDGES}
-
-# --- the session: what the IMU measures, sample by sample --------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class Session:
-    """Physical readings of one emulated session, (n,) or (n, 3): `gyro` °/s, `acc` mg,
-    `mag` mG (raw, i.e. before the SEM correction), `supply_v`, `temp_c`, `aux_v`;
-    `position` (n,) is the position index of each still sample, −1 while moving; `truth`
-    holds each sensor's `model.Params`, `reference` the magnitudes (1000 mg, field in mG)."""
-
-    gyro: np.ndarray
-    acc: np.ndarray
-    mag: np.ndarray
-    supply_v: np.ndarray
-    temp_c: np.ndarray
-    aux_v: np.ndarray
-    position: np.ndarray
-    truth: dict
-    reference: dict
-    rate: float
-
-    def __len__(self):
-        return len(self.position)
-
-    def words(self, gyro_range: int = 300) -> np.ndarray:
-        """The device words (n, 12), ND set on every word, EA clear."""
-        cache = self.__dict__.setdefault("_words", {})
-        if gyro_range not in cache:
-            cache[gyro_range] = adis.encode_burst(supply_v=self.supply_v, gyro=self.gyro, acc=self.acc, mag=self.mag,
-                                                  temp_c=self.temp_c, aux_v=self.aux_v, gyro_range=gyro_range)
-        return cache[gyro_range]
-
-
-def _hat(v):
-    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
-
-
-def _exp_so3(phi):
-    a = np.linalg.norm(phi)
-    if a < 1e-12:
-        return np.eye(3)
-    K = _hat(phi / a)
-    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
-
-
-def _log_so3(R):
-    """Rotation vector of R (robust near 0 and π)."""
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    a = math.acos(c)
-    if a < 1e-9:
-        return np.zeros(3)
-    if math.pi - a < 1e-6:
-        # near π the skew part vanishes: take the axis from the symmetric part (either sign is π)
-        B = (R + np.eye(3)) / 2
-        k = int(np.argmax(np.diag(B)))
-        axis = B[:, k] / math.sqrt(max(B[k, k], 1e-300))
-        return a * axis / np.linalg.norm(axis)
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    return a * w / (2 * math.sin(a))
-
-
-def make_session(*, protocol="paper-acc", preset: str = "adis16405-table1", hold: int = 250, move: int = 100,
-                 seed: int = 0, start_position: int = 0, rate: float = adis.FULL_RATE_HZ,
-                 gyro_bias_sd: float = 1.0, gyro_noise_sd: float = 0.9, noise_sd: dict | None = None,
-                 supply_v: float = 5.0, temp_c: float = 25.0, aux_v: float = 0.0) -> Session:
-    """A session fed by the simulator.
-
-    **Arguments:**
-    - `protocol`: 'paper-acc' (36 positions), 'paper-mag' (21), or a number N (random
-      attitudes), as `jaxcal capture --protocol`.
-    - `preset`: the simulator's unit ('adis16405-table1' or 'adis16405-random' drawn with `seed`).
-    - `hold`, `move`: samples still at each position, samples of each rotation between them.
-    - `start_position`: leave out the positions before it (a resumed session).
-    - `rate`: samples/s (sets the timestamps and the gyro rates of the motion).
-    - `noise_sd`: per-sample acc/mag noise sd (the simulator's data-sheet figures by default).
-    """
-    from ..device.recording import parse_protocol
-    from .simulator import protocol_rotations, simulate
-
-    sim_protocol, sensors, count = parse_protocol(protocol)
-    if hold < 1 or move < 2:
-        raise ValueError(f"hold must be >= 1 and move >= 2 samples, got {hold} and {move}")
-    rng = np.random.default_rng(seed)
-    # parse_protocol names the sensors whose coverage counts: ('mag',) for the 21-position set.
-    C = protocol_rotations(sim_protocol, "mag" if sensors == ("mag",) else "acc",
-                           None if sim_protocol == "paper" else count, rng)
-    if not 0 <= start_position < len(C):
-        raise ValueError(f"start_position must be in 0..{len(C) - 1}, got {start_position}")
-    kw = dict(preset=preset, sensor="both", per_sample=True, noise_sd=noise_sd)
-    still = simulate(rotations=C[start_position:], samples=hold, seed=seed, **kw)
-    truth = still.truth
-    # the rotations between positions: C(τ) = C_k · exp(s(τ) φ), s = (1 − cos πτ)/2
-    tau = np.arange(1, move + 1) / (move + 1)
-    s, ds = (1 - np.cos(np.pi * tau)) / 2, np.pi / 2 * np.sin(np.pi * tau) * rate / (move + 1)
-    moves, rates = [], []
-    for k in range(start_position, len(C) - 1):
-        phi = _log_so3(C[k].T @ C[k + 1])
-        moves += [C[k] @ _exp_so3(si * phi) for si in s]
-        rates.append(np.degrees(phi)[None, :] * ds[:, None])  # body rate, °/s
-    n_pos = len(C) - start_position
-    pieces_acc, pieces_mag, pieces_gyro, position = [], [], [], []
-    if moves:
-        moving = simulate(rotations=np.array(moves), samples=1, seed=seed + 1, params=truth, **kw)
-    bias = rng.normal(scale=gyro_bias_sd, size=3)
-    for j in range(n_pos):
-        sl = slice(j * hold, (j + 1) * hold)
-        pieces_acc.append(still.acc[sl])
-        pieces_mag.append(still.mag[sl])
-        pieces_gyro.append(np.zeros((hold, 3)))
-        position.append(np.full(hold, start_position + j))
-        if j < n_pos - 1:
-            ml = slice(j * move, (j + 1) * move)
-            pieces_acc.append(moving.acc[ml])
-            pieces_mag.append(moving.mag[ml])
-            pieces_gyro.append(rates[j])
-            position.append(np.full(move, -1))
-    gyro = np.concatenate(pieces_gyro)
-    n = len(gyro)
-    gyro = gyro + bias + rng.normal(scale=gyro_noise_sd, size=(n, 3))
-    return Session(
-        gyro=gyro, acc=np.concatenate(pieces_acc), mag=np.concatenate(pieces_mag),
-        supply_v=supply_v + rng.normal(scale=2e-3, size=n), temp_c=temp_c + rng.normal(scale=0.1, size=n),
-        aux_v=np.full(n, aux_v), position=np.concatenate(position), truth=truth,
-        reference=dict(still.reference), rate=rate,
-    )
-
-
-# --- the IMU on the SPI bus --------------------------------------------------------------
-
-
-class SpiDevice:
-    """Register-level ADIS16405 on SPI: 16-bit frames, reads answered one frame late."""
-
-    def __init__(self, session: Session, *, product_id: int = 0x4015, gyro_range: int = 300):
-        self.session = session
-        self.regs = dict(adis.DEFAULTS)
-        self.regs[adis.PRODUCT_ID] = product_id
-        self.regs[adis.SENS_AVG] = adis.sens_avg_value(gyro_range, 2)
-        self.regs[adis.DIAG_STAT] = 0
-        self.index = -1  # current sample (none before the first burst)
-        self.words = np.zeros(adis.BURST_WORDS, dtype=np.uint16)
-        self._pending = 0
-
-    def gyro_range(self) -> int:
-        try:
-            return adis.gyro_range(self.regs[adis.SENS_AVG])
-        except ValueError:
-            return 300
-
-    def next_sample(self, index: int, diag: int = 0) -> np.ndarray:
-        """Make sample `index` current (a new sample: ND on every word); `diag` flags are
-        raised in DIAG_STAT. Returns the words as a burst delivers them."""
-        self.index = index
-        self.regs[adis.DIAG_STAT] |= diag
-        w = self.session.words(self.gyro_range())[index % len(self.session)].copy()
-        if self.regs[adis.DIAG_STAT]:
-            w |= adis.EA_BIT
-        self.words = w
-        return w
-
-    def _read(self, addr: int) -> int:
-        addr &= 0x7E
-        if addr in adis.BURST_ORDER:
-            return int(self.words[adis.BURST_ORDER.index(addr)])
-        value = self.regs.get(addr, 0)
-        if addr == adis.DIAG_STAT:
-            self.regs[adis.DIAG_STAT] = 0  # clears on read
-        return value
-
-    def _write(self, addr: int, byte: int):
-        reg, high = addr & 0x7E, addr & 1
-        old = self.regs.get(reg, 0)
-        self.regs[reg] = (old & 0x00FF) | byte << 8 if high else (old & 0xFF00) | byte
-        if reg == adis.GLOB_CMD and high and self.regs[reg] == adis.GLOB_CMDS["software_reset"]:
-            pid = self.regs[adis.PRODUCT_ID]
-            self.regs = dict(adis.DEFAULTS, **{adis.PRODUCT_ID: pid, adis.DIAG_STAT: 0})
-
-    def transfer(self, mosi: bytes, burst_words=None) -> bytes:
-        """One chip-select cycle. `burst_words` (12,) are clocked out if the cycle opens
-        with `3E 00`."""
-        out = bytearray()
-        queue = []
-        for f in range(len(mosi) // 2):
-            hi, lo = mosi[2 * f], mosi[2 * f + 1]
-            out += self._pending.to_bytes(2, "big")
-            if queue:
-                self._pending = queue.pop(0)
-                continue
-            if f == 0 and hi == adis.BURST_CMD and lo == 0 and burst_words is not None:
-                queue = [int(w) for w in burst_words]
-                self._pending = queue.pop(0)
-            elif hi & adis.WRITE_BIT:
-                self._write(hi & 0x7F, lo)
-                self._pending = 0
-            else:
-                self._pending = self._read(hi)
-        if len(mosi) % 2:  # a half frame: the device sees no complete word
-            out.append(self._pending >> 8)
-        return bytes(out)
-
 
 # --- the emulator ------------------------------------------------------------------------
 
@@ -721,6 +521,8 @@ def main(argv=None) -> int:
     emu = Emulator(args.bridge, session, rate=args.rate or None, faults=args.fault, product_id=args.product_id,
                    loop=args.loop, at_end=args.at_end, seed=args.seed)
     print(emu.path, flush=True)
+    from ..core import model
+
     print(f"ADIS16405 emulator ({args.bridge}, {len(session)} samples, truth: "
           + "; ".join(f"{s} {model.to_dict(p)}" for s, p in session.truth.items()) + ")",
           file=sys.stderr, flush=True)
