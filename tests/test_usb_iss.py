@@ -85,7 +85,7 @@ def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):
     assert len(err.strip().splitlines()) == 1
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) in 3 tries" in err
     assert "try 1: failure reply 00 00 00 00 … (the adapter could not do the transfer)" in err
-    assert "try 2: burst " in err and "ND differs between the words of one burst" in err
+    assert "try 2: burst words " in err and "ND differs between the words of one burst" in err
     assert "try 3: no reply within 0.2 s" in err
     assert "SPI mode" not in err  # the old message blamed the adapter's mode
     assert "holds the 40 samples received before that" in err
@@ -114,6 +114,11 @@ def test_a_missing_reply_within_the_tries_is_recovered(run_cli, tmp_path):
     assert code == 0, err
     assert_matches_sent(rec, emu.intact()[:COUNT])
     assert _counters(2, 0, 2, 0) in out
+
+
+def test_default_timeout_message_rounds_the_wait(run_cli, tmp_path):
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@5=3"], timeout=2)
+    assert code == 2 and "within 2 s (3 tries of 0.667 s)" in err
 
 
 def test_wait_per_try_follows_the_timeout():
@@ -164,3 +169,18 @@ def test_register_reads_running_out(run_cli, tmp_path):
     assert code == 2
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3C 00, 61 00 00 (read register 0x3C) in 3 tries" in err
     assert "holds the 50 samples received before that" in err  # the EA burst without its DIAG_STAT is not written
+
+
+def test_docs_state_the_policy_the_code_follows():
+    import pathlib
+
+    doc = (pathlib.Path(__file__).parent.parent / "docs" / "recording.md").read_text()
+    assert f"**wait = min({ISS_MAX_WAIT:g} s, timeout / {ISS_TRIES})**" in doc
+    assert f"**At most {ISS_TRIES} tries** per command" in doc
+    lo, hi = adis.SUPPLY_BAND_V
+    assert f"{lo}–{hi} V ± {adis.SUPPLY_MARGIN_V:g} V" in doc
+    assert f"{adis.RANGE_MARGIN:g} × ±{adis.ACC_RANGE_MG / 1000:g} g, {adis.RANGE_MARGIN:g} × ±{adis.MAG_RANGE_MG / 1000:g} gauss" in doc
+    t0, t1 = adis.TEMP_LIMITS_C
+    assert f"−{-t0:g} … +{t1:g} °C" in doc
+    # and the recorded output it shows is what this build prints
+    assert _counters(5, 4, 1, 11) in doc

@@ -5,7 +5,12 @@ to do, waits for Enter, waits until the unit is still (gyro and accelerometer sd
 thresholds), averages --samples samples and appends the row to the positions CSV at once, then
 shows the coverage against the paper's rule (>= 3 positions per quadrant per axis).
 --resume continues an interrupted session; --auto runs without prompts (scripted rigs: after each
-position the unit must move, then settle)."""
+position the unit must move, then settle). The bridges and their rules are those of jaxcal
+record (see jaxcal record --help and docs/recording.md). JAX (for the coverage count) is loaded
+before the port is opened, so that the port does not fill up while it loads.
+Exit codes: 0 every position captured, or q at a prompt; 1 an unexpected internal error (a
+traceback); 2 bad arguments, a position that never became still with --auto, or the bridge
+failed (the positions captured so far are kept: continue with --resume); 130 Ctrl-C."""
 
 
 def add_arguments(p):

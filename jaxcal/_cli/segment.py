@@ -2,7 +2,8 @@ HELP = "find still intervals in a recording and average them into positions"
 DESCRIPTION = """Find the still intervals of a continuous recording (jaxcal record's CSV): windows of
 --window samples whose gyro and accelerometer sd are under the thresholds. Each interval of at
 least --min-samples samples is averaged into one position of the positions CSV; shorter ones are
-rejected and reported."""
+rejected and reported. Exit codes: 0 positions written; 1 an unexpected internal error (a
+traceback); 2 bad arguments, a file that is not a recording, or no still interval long enough."""
 #: jaxcal.cli: this command computes nothing with JAX.
 USES_JAX = False
 

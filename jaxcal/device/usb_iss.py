@@ -149,7 +149,7 @@ class UsbIssBridge(Bridge):
         reply = self._collect(n_reply)
         if not reply:
             self.stats.missed_replies += 1
-            raise _Missing(f"no reply within {self.wait:g} s")
+            raise _Missing(f"no reply within {self.wait:.3g} s")
         try:
             if len(reply) < n_reply and reply[:1] != b"\x00":
                 raise _Rejected(f"truncated reply {_hex(reply)} ({len(reply)} of {n_reply} bytes)")
@@ -174,7 +174,7 @@ class UsbIssBridge(Bridge):
                 raise BridgeError(str(e)) from None
         if all(r.startswith("no reply") for r in reasons):
             raise Silence(f"no reply from the USB-ISS on {self.port} to {label} within {self.timeout:g} s "
-                          f"({ISS_TRIES} tries of {self.wait:g} s); check that --port is the USB-ISS "
+                          f"({ISS_TRIES} tries of {self.wait:.3g} s); check that --port is the USB-ISS "
                           f"(USB ID 04D8:FFEE) and that it is plugged in")
         tries = "; ".join(f"try {k + 1}: {r}" for k, r in enumerate(reasons))
         raise BadReplies(f"no valid reply from the USB-ISS on {self.port} to {label} in {ISS_TRIES} tries ({tries}); "
@@ -303,7 +303,8 @@ class UsbIssBridge(Bridge):
         words = adis.words_from_bytes(reply[2:])
         why = adis.check_burst(words[0], gyro_range=self.gyro_range)
         if why is not None:
-            raise _Rejected(f"burst {_hex(reply[2:], 6)}: {why}")
+            shown = " ".join(f"{int(w):04X}" for w in words[0, :4])
+            raise _Rejected(f"burst words {shown} …: {why}")
         return words
 
     def read(self, max_samples=None):
