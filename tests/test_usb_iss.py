@@ -34,8 +34,11 @@ def _counters(retries, rejected, missing, stray):
 FAULTS = [
     ("stray@40", [], 0, 0, 0, 1),  # one stray byte after reply 40: cleared before command 41
     ("stray@40=9", [], 0, 0, 0, 9),
-    ("stale@40", [40], 1, 1, 0, 3),  # FF 00 00 ahead of reply 40: read shifted, rejected, 3 bytes left over
-    ("garbage@40=7", [40], 1, 1, 0, 7),  # 7 garbage bytes ahead of reply 40
+    ("stale@40", [], 0, 0, 0, 3),  # FF 00 00 ahead of reply 40: the reply behind it is found
+    ("garbage@40=7", [], 0, 0, 0, 7),  # 7 garbage bytes ahead of reply 40: likewise
+    # garbage and a truncated reply: neither reading passes; the first 27 bytes count as the
+    # (rejected) reply, the 2 after them as stray
+    ("garbage@40=7 drop@40", [40], 1, 1, 0, 2),
     ("drop@40", [40], 1, 1, 0, 0),  # a truncated reply (5 bytes short)
     ("skip@40", [40], 1, 0, 1, 0),  # no reply at all
     ("fail@40", [40], 1, 1, 0, 0),  # the documented failure reply 00 …
@@ -46,7 +49,7 @@ FAULTS = [
                          ids=[f[0] for f in FAULTS])
 def test_each_fault_alone_loses_only_the_wrecked_burst(run_cli, tmp_path, fault, wrecked, retries, rejected,
                                                        missing, stray):
-    code, out, err, rec, emu = _record(run_cli, tmp_path, [fault])
+    code, out, err, rec, emu = _record(run_cli, tmp_path, fault.split())
     assert code == 0, err
     assert [f.index for f in emu.sent if not f.intact] == wrecked
     assert_matches_sent(rec, emu.intact()[:COUNT])  # every intact burst, in order, and nothing else
@@ -58,13 +61,15 @@ def test_each_fault_alone_loses_only_the_wrecked_burst(run_cli, tmp_path, fault,
 
 def test_the_shifted_reply_of_the_issue_is_not_recorded(run_cli, tmp_path):
     """A stale FF 00 00 ahead of a reply: the old reader recorded the shifted bytes (supply
-    0.33 V, 25 g). Every recorded row is physical."""
+    0.33 V, 25 g). Now the shifted reading is refused and the whole reply behind the stale
+    bytes is recorded instead; every row is physical."""
     code, out, err, rec, emu = _record(run_cli, tmp_path, ["stale@40", "stale@41"])
     assert code == 0, err
+    assert all(f.intact for f in emu.sent)
     assert (np.abs(rec["supply_v"] - 5.0) < 0.05).all()
     assert (np.abs(np.column_stack([rec["acc_x"], rec["acc_y"], rec["acc_z"]])) < 1100).all()
-    assert_matches_sent(rec, emu.intact()[:COUNT])
-    assert _counters(2, 2, 0, 6) in out
+    assert_matches_sent(rec, emu.sent[:COUNT])
+    assert _counters(0, 0, 0, 6) in out
 
 
 def test_every_fault_in_one_recording_counted_exactly(run_cli, tmp_path):
@@ -72,25 +77,35 @@ def test_every_fault_in_one_recording_counted_exactly(run_cli, tmp_path):
               "stray@141", "fail@160", "fail@161"]  # two in a row: the third try succeeds
     code, out, err, rec, emu = _record(run_cli, tmp_path, faults)
     assert code == 0, err
-    assert [f.index for f in emu.sent if not f.intact] == [40, 60, 80, 100, 120, 160, 161]
+    assert [f.index for f in emu.sent if not f.intact] == [80, 100, 120, 160, 161]
     assert_matches_sent(rec, emu.intact()[:COUNT])
-    assert f"{COUNT} samples, 1 EA events, {_counters(7, 6, 1, 5 + 3 + 7 + 1)}" in out
+    assert f"{COUNT} samples, 1 EA events, {_counters(5, 4, 1, 5 + 3 + 7 + 1)}" in out
     row = np.flatnonzero(rec["ea"])
     assert len(row) == 1 and rec["diag"][row[0]] == 0x0010  # DIAG_STAT read after the EA burst
 
 
 def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):
-    code, out, err, rec, emu = _record(run_cli, tmp_path, ["fail@40", "stale@41", "skip@42"])
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["fail@40", "drop@41", "skip@42"])
     assert code == 2
     assert len(err.strip().splitlines()) == 1
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) in 3 tries" in err
     assert "try 1: failure reply 00 00 00 00 … (the adapter could not do the transfer)" in err
-    assert "try 2: burst words " in err and "ND differs between the words of one burst" in err
+    assert "try 2: truncated reply FF 00 00 88 … (22 of 27 bytes)" in err
     assert "try 3: no reply within 0.2 s" in err
     assert "SPI mode" not in err  # the old message blamed the adapter's mode
     assert "holds the 40 samples received before that" in err
     assert_matches_sent(rec, emu.sent[:40])
-    assert "recorded 40 samples" in out and _counters(2, 2, 1, 3) in out
+    assert "recorded 40 samples" in out and _counters(2, 2, 1, 0) in out
+
+
+def test_a_shifted_reading_that_fails_is_named(run_cli, tmp_path):
+    """Garbage ahead of a truncated reply, three times: no reading passes; the reason is
+    the first reading's (here a burst whose flags disagree, or a first byte other than FF)."""
+    faults = [f for k in (40, 41, 42) for f in (f"stale@{k}", f"drop@{k}=2")]
+    code, out, err, rec, emu = _record(run_cli, tmp_path, faults)
+    assert code == 2
+    assert err.count("ND differs between the words of one burst") == 3
+    assert_matches_sent(rec, emu.sent[:40])
 
 
 def test_failure_replies_running_out(run_cli, tmp_path):
@@ -183,4 +198,62 @@ def test_docs_state_the_policy_the_code_follows():
     t0, t1 = adis.TEMP_LIMITS_C
     assert f"−{-t0:g} … +{t1:g} °C" in doc
     # and the recorded output it shows is what this build prints
-    assert _counters(5, 4, 1, 11) in doc
+    assert _counters(3, 2, 1, 11) in doc
+
+
+# --- the two readings of a reply, on a scripted port ------------------------------------
+
+class ScriptedPort:
+    """A stand-in for the serial port: each write gets the next scripted answer."""
+
+    def __init__(self, answers):
+        self.answers = list(answers)
+        self.buf = bytearray()
+        self.writes = []
+
+    @property
+    def in_waiting(self):
+        return len(self.buf)
+
+    def write(self, data):
+        self.writes.append(bytes(data))
+        self.buf += self.answers.pop(0)
+
+    def read(self, n):
+        out = bytes(self.buf[:n])
+        del self.buf[:n]
+        return out
+
+
+def _bridge(answers):
+    br = UsbIssBridge("scripted", timeout=0.3)
+    br.ser = ScriptedPort(answers)
+    br._t0 = 0.0
+    return br
+
+
+def _reply(words):
+    return b"\xff\x00\x00" + np.asarray(words, dtype=">u2").tobytes()
+
+
+def test_a_reply_behind_stray_bytes_is_found_and_one_before_them_kept():
+    w = session().words()[:3]
+    br = _bridge([b"\x42" + _reply(w[0]), _reply(w[1]) + b"\x42\x43", _reply(w[2])])
+    got = [br.read().words[0].tolist() for _ in range(3)]
+    assert got == w.tolist()
+    assert (br.stats.stray_bytes, br.stats.rejected_replies, br.stats.retries) == (3, 0, 0)
+
+
+def test_two_readings_that_both_pass_are_refused_and_retried():
+    """A register read answered FF FF 40 15: FF FF 40 and FF 40 15 both open with FF; which
+    is the reply cannot be told, so it is asked again."""
+    br = _bridge([b"\xff\x00\x00", b"\xff\xff\x40\x15", b"\xff\x00\x00", b"\xff\x40\x15"])
+    assert br.read_register(adis.PRODUCT_ID) == 0x4015
+    assert (br.stats.rejected_replies, br.stats.retries, br.stats.stray_bytes) == (1, 1, 1)
+    assert br.ser.writes == [b"\x61\x56\x00", b"\x61\x00\x00"] * 2
+
+
+def test_a_register_reply_with_one_stray_byte_after_it_is_kept():
+    br = _bridge([b"\xff\x00\x00", b"\xff\x40\x15\x99"])
+    assert br.read_register(adis.PRODUCT_ID) == 0x4015
+    assert (br.stats.rejected_replies, br.stats.stray_bytes) == (0, 1)

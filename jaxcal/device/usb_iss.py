@@ -22,11 +22,16 @@ one exchange with these rules (issue 16):
    burst, `adis16405.check_burst` (ND and EA the same on all 12 words, the 12-bit words'
    bits 13:12 clear, supply within 4.75..5.25 V ± 0.1 V and acceleration and field within
    1.05 × ±18 g and ±2.5 gauss unless EA is set, temperature within −55..100 °C).
-4. A reply that fails a check is *rejected* (`rejected_replies`); no reply within `wait`
-   is *missing* (`missed_replies`). Either way the input is drained until the port has
-   been quiet for one read timeout (those bytes are `stray_bytes`), and the same command
-   is sent again (`retries`): at most `ISS_TRIES` = 3 tries per command. A burst sent again
-   reads the IMU's current sample; the one lost is simply not recorded.
+4. When the first n bytes fail a check, or more bytes follow them at once, the input is
+   read until the port has been quiet for one read timeout, and two readings are checked:
+   the first n bytes (stray bytes after the reply) and the last n (stray bytes ahead of
+   it: a stale reply, garbage). The one that passes is the reply; the other bytes are
+   `stray_bytes`. If neither passes, or both pass and differ, the reply is *rejected*
+   (`rejected_replies`; its first n bytes count as the reply, the rest as stray); no
+   reply within `wait` is *missing* (`missed_replies`). Then the same command is sent
+   again (`retries`): at most `ISS_TRIES` = 3 tries per command. A burst sent again
+   reads the IMU's current sample; the wrecked one is not recorded. A register read
+   (`61 addr 00`, `61 00 00`) is retried as a pair: the second alone would answer for 0x00.
 5. When the tries run out the recording stops: `Silence` if no reply came at all (in
    3 × `wait` <= `timeout` seconds), `BadReplies` naming each try's reason otherwise.
    A NACK of `5A 02` (`00 <reason>`) is an answer, not a fault: it stops at once.
@@ -117,13 +122,14 @@ class UsbIssBridge(Bridge):
                 return
             self.stats.stray_bytes += len(self._port_call(self.ser.read, n))
 
-    def _drain(self):
-        """Read and count bytes until one read timeout passes without any (rule 4)."""
+    def _drain(self) -> bytes:
+        """Read bytes until one read timeout passes without any (rule 4)."""
+        out = bytearray()
         while True:
             got = self._port_call(self.ser.read, max(1, self._port_call(lambda: self.ser.in_waiting)))
             if not got:
-                return
-            self.stats.stray_bytes += len(got)
+                return bytes(out)
+            out += got
 
     def _collect(self, n: int) -> bytes:
         """The first `n` bytes after the command, or fewer when `wait` runs out; a reply
@@ -150,14 +156,33 @@ class UsbIssBridge(Bridge):
         if not reply:
             self.stats.missed_replies += 1
             raise _Missing(f"no reply within {self.wait:.3g} s")
+        first, why = self._try_check(check, reply, n_reply)
+        if why is None and not self._port_call(lambda: self.ser.in_waiting):
+            return first  # the usual case: n bytes that pass, and nothing after them
+        # More bytes than a reply, or a reply that fails: read all there is, then look at
+        # both readings, the first n bytes and the last n (bytes ahead of the reply).
+        data = reply + self._drain()
+        self.stats.stray_bytes += len(data) - min(len(data), n_reply)
+        last, why_last = (first, why) if len(data) == len(reply) else self._try_check(check, data[-n_reply:], n_reply)
+        if why is None and why_last is None:
+            if data[:n_reply] == data[-n_reply:] or first == last:
+                return first
+            why = (f"two readings pass, {_hex(data[:n_reply])} and {_hex(data[-n_reply:])} "
+                   f"({len(data)} bytes arrived for a {n_reply}-byte reply)")
+        elif why is None or why_last is None:
+            return first if why is None else last
+        self.stats.rejected_replies += 1
+        raise _Rejected(why)
+
+    @staticmethod
+    def _try_check(check, reply: bytes, n_reply: int):
+        """(value, None) if `reply` passes, else (None, the reason)."""
         try:
             if len(reply) < n_reply and reply[:1] != b"\x00":
                 raise _Rejected(f"truncated reply {_hex(reply)} ({len(reply)} of {n_reply} bytes)")
-            return check(reply)
-        except _Rejected:
-            self.stats.rejected_replies += 1
-            self._drain()
-            raise
+            return check(reply), None
+        except _Rejected as e:
+            return None, str(e)
 
     def _retry(self, label: str, fn):
         """`fn()` until it returns, at most `ISS_TRIES` times (rule 5); `label` names the

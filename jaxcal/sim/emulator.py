@@ -28,13 +28,13 @@ command, counting every `61 3E 00 …` received, answered well or not):
 
 | kind | bridges | effect |
 |---|---|---|
-| `garbage` | all | `arg` random bytes (default 17) before the frame; ascii: a junk line; usb-iss: before the burst reply, in the same write (the reply is read shifted) |
+| `garbage` | all | `arg` random bytes (default 17) before the frame; ascii: a junk line; usb-iss: before the burst reply, in the same write (the first bytes read are shifted; the reply behind them is whole) |
 | `drop` | all | `arg` bytes (default 5) of the frame are lost; ascii: the line's end, so it merges with the next line (both logged as not intact); usb-iss: the reply's last bytes (a truncated reply) |
 | `crc` | stream | one burst byte flipped after the CRC was computed |
 | `skip` | all | `arg` frames (default 1) never sent (the counter still advances); usb-iss: `arg` burst commands get no reply |
 | `ea` | stream, usb-iss | EA set on every word, DIAG_STAT = `arg` (default 0x0001, supply low) |
 | `stray` | usb-iss | `arg` random bytes (default 1) after the burst reply (the reply itself is intact) |
-| `stale` | usb-iss | a stale `FF 00 00` (a late register-read reply) before the burst reply |
+| `stale` | usb-iss | a stale `FF 00 00` (a late register-read reply) before the burst reply (whole behind it) |
 | `fail` | usb-iss | the documented failure reply `00 …` (as long as a good one) instead of the burst |
 | `regfail` | usb-iss | the next `arg` (default 1) register transfers after the burst (e.g. its DIAG_STAT read) get `00 …`; the IMU never sees them |
 | `disconnect` | all | the port closes (after the reader has drained what was sent) |
@@ -468,13 +468,15 @@ class Emulator:
                 diag = 0x0001 if f.arg is None else int(f.arg)
         burst = self.device.next_sample(k % n, diag)
         reply = b"\xff" + self.device.transfer(data, burst)
-        pre, post, kind = b"", b"", None
+        pre, post, kind, intact = b"", b"", None, True
         skip_f = next((f for f in faults if f.kind == "skip"), None)
         if skip_f is not None:
             self._iss_skip = 1 if skip_f.arg is None else int(skip_f.arg)
         reg_f = next((f for f in faults if f.kind == "regfail"), None)
         if reg_f is not None:
             self._reg_fail = 1 if reg_f.arg is None else int(reg_f.arg)
+        # garbage, stale and stray bytes around a reply leave the reply itself whole (intact);
+        # drop, fail and skip wreck or withhold it
         for f in faults:
             if f.kind == "garbage":
                 pre += self.rng.integers(0, 256, 17 if f.arg is None else int(f.arg), dtype=np.uint8).tobytes()
@@ -483,15 +485,16 @@ class Emulator:
                 pre, kind = pre + b"\xff\x00\x00", "stale"
             elif f.kind == "stray":
                 post += self.rng.integers(0, 256, 1 if f.arg is None else int(f.arg), dtype=np.uint8).tobytes()
+                kind = "stray"
             elif f.kind == "drop":
-                reply, kind = reply[:-(5 if f.arg is None else int(f.arg))], "drop"
+                reply, kind, intact = reply[:-(5 if f.arg is None else int(f.arg))], "drop", False
             elif f.kind == "fail":
-                reply, kind = b"\x00" + bytes(len(data)), "fail"
+                reply, kind, intact = b"\x00" + bytes(len(data)), "fail", False
         if self._iss_skip:
             self._iss_skip -= 1
-            pre, reply, post, kind = b"", b"", b"", "skip"
+            pre, reply, post, kind, intact = b"", b"", b"", "skip", False
         self.sent.append(SentFrame(k % n, k, 0, int(self.device.regs[adis.DIAG_STAT]), burst.copy(),
-                                   kind is None, kind))
+                                   intact, kind))
         return buf[:], pre + reply + post, None
 
 
