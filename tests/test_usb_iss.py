@@ -9,7 +9,7 @@ import pytest
 from _emulator_helpers import assert_matches_sent, read_record, session
 
 from jaxcal.device import adis16405 as adis
-from jaxcal.device.bridges import ISS_MAX_WAIT, ISS_TRIES, UsbIssBridge
+from jaxcal.device.bridges import ISS_MAX_WAIT, ISS_TRIES, BridgeError, UsbIssBridge
 from jaxcal.sim.emulator import Emulator
 
 BURST = bytes([0x61, 0x3E, 0x00]) + bytes(24)
@@ -257,3 +257,31 @@ def test_a_register_reply_with_one_stray_byte_after_it_is_kept():
     br = _bridge([b"\xff\x00\x00", b"\xff\x40\x15\x99"])
     assert br.read_register(adis.PRODUCT_ID) == 0x4015
     assert (br.stats.rejected_replies, br.stats.stray_bytes) == (0, 1)
+
+
+VERSION, ACK = b"\x07\x08\x00", b"\xff\x00"
+READ_PID = [b"\xff\x00\x00", b"\xff\x40\x15"]
+READ_SENS = [b"\xff\x00\x00", b"\xff\x04\x02"]
+
+
+def test_start_up_finds_the_version_behind_a_stray_byte():
+    br = _bridge([b"\x99" + VERSION, ACK, *READ_PID, *READ_SENS])
+    br._start()
+    assert br.version == {"module_id": 7, "firmware": 8, "mode": 0} and br.product_id == 0x4015
+    assert br.gyro_range == 300 and (br.stats.stray_bytes, br.stats.retries) == (1, 0)
+
+
+def test_start_up_retries_a_garbled_ack_but_not_a_nack():
+    br = _bridge([VERSION, b"\xff\x01", ACK, *READ_PID, *READ_SENS])
+    br._start()
+    assert br.ser.writes[1:3] == [b"\x5a\x02\x93\x05"] * 2 and br.stats.rejected_replies == 1
+    br = _bridge([VERSION, b"\x00\x06"])
+    with pytest.raises(BridgeError, match=r"refused SPI mode 3 at 1000 kHz \(5A 02 93 05 → NACK 0x06: internal error 1\)"):
+        br._start()
+    assert len(br.ser.writes) == 2  # a NACK is an answer: not asked again
+
+
+def test_start_up_asks_again_before_refusing_a_product_id():
+    br = _bridge([VERSION, ACK, b"\xff\x00\x00", b"\xff\x41\x16", *READ_PID, *READ_SENS])
+    br._start()
+    assert br.product_id == 0x4015
