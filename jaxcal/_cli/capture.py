@@ -30,7 +30,7 @@ def add_arguments(p):
 
 
 def run(args):
-    from ..device.recording import Stillness, capture, captured_positions, check_capture_args
+    from ..device.positions import Stillness, capture, captured_positions, check_capture_args
     from .record import open_bridge
 
     # bad --protocol, --samples, thresholds or --out: say so before touching the port

@@ -20,7 +20,7 @@ def add_arguments(p):
 
 def run(args):
     from ..errors import InputError
-    from ..device.recording import Stillness, segment, write_positions
+    from ..device.positions import Stillness, segment, write_positions
 
     res = segment(args.file, window=args.window, min_samples=args.min_samples,
                   crit=Stillness(args.gyro_sd, args.acc_sd))

@@ -1,6 +1,6 @@
-"""Recording, guided capture of static positions, and segmentation of recordings.
+"""Recording (`jaxcal record`): the record file and the loop that fills it.
 
-**Record file** (`record`): a CSV with the header `RECORD_COLUMNS`, one row per sample:
+**Record file**: a CSV with the header `RECORD_COLUMNS`, one row per sample:
 
     t        s     bridge timestamp (stream) or host time since the port opened
     seq      –     the stream's frame counter (unwrapped), or the sample count
@@ -11,130 +11,33 @@
 
 Rows are written and flushed as they arrive, so the file is valid CSV up to its last
 complete row whatever stops the recording (Ctrl-C, a crash, an unplugged adapter).
+`docs/recording.md` states every rule, with the exit codes of the command.
 
-**Positions file** (`capture`, `segment`): `POSITION_COLUMNS`, one row per static
-position: its `position` index, the mean acc (mg), mag (mG), gyro (°/s) and temperature,
-the number of samples averaged, the largest per-axis sample sd of acc and gyro, and the
-time span. `jaxcal.files.io.read_positions` reads it.
-
-**Stillness**: a window of samples is still when the sample standard deviation of every
-gyro axis is <= `gyro_sd` (°/s) and of every accelerometer axis <= `acc_sd` (mg). The
-defaults (3 °/s, 30 mg) sit at about 3× the data-sheet output noise without filtering
-(0.9 °/s, 9 mg rms), so noise alone does not break stillness while any hand or rig motion
-does. (A slow rotation at a constant rate keeps both sds low and is not caught.)
-
-**Coverage** (the paper's rule: >= 3 positions per quadrant per axis) is counted by
-`jaxcal.core.diagnostics.coverage`, the same count `jaxcal calibrate` checks afterwards, on the
-raw position means (the ADIS16405's biases are small against 1 g and the Earth's field).
+Static positions (capture, segment, the positions file) live in `jaxcal.device.positions`
+and stillness in `jaxcal.device.stillness`; their names are importable from here too.
 """
 
 from __future__ import annotations
 
-import contextlib
-import csv
 import dataclasses
-import math
-import os
-import signal
-import threading
 import time
 
 import numpy as np
 
 from . import adis16405 as adis
 from ..errors import InputError
+from ._files import _check_out_dir, _ctrl_c_after, _fsync
+from .positions import (POSITION_COLUMNS, CaptureResult, SegmentResult, capture, captured_positions,  # noqa: F401
+                        check_capture_args, coverage, format_coverage, parse_protocol, protocol_steps, segment,
+                        write_positions)
+from .stillness import Stillness, find_still_intervals, still_windows, window_sd  # noqa: F401
 
 RECORD_COLUMNS = ("t", "seq", "supply_v", "gyro_x", "gyro_y", "gyro_z", "acc_x", "acc_y", "acc_z",
                   "mag_x", "mag_y", "mag_z", "temp_c", "aux_v", "nd", "ea", "diag")
-POSITION_COLUMNS = ("position", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "gyro_x", "gyro_y",
-                    "gyro_z", "temp_c", "samples", "acc_sd", "gyro_sd", "t_start", "t_end")
 # t with microseconds; physical values to 10 significant digits, which is every digit of
 # code × scale (and drops the binary representation noise such as -60.300000000000004)
 _ROW = "%.6f,%d," + ",".join(["%.10g"] * 12) + ",%d,%d,%d\n"
 
-
-@dataclasses.dataclass(frozen=True)
-class Stillness:
-    """Thresholds of stillness: largest per-axis sample sd of gyro (°/s) and acc (mg)."""
-
-    gyro_sd: float = 3.0
-    acc_sd: float = 30.0
-
-    def __post_init__(self):
-        if not (self.gyro_sd > 0 and self.acc_sd > 0):
-            raise InputError(f"stillness thresholds must be positive (gyro {self.gyro_sd} °/s, acc {self.acc_sd} mg)")
-
-
-# --- protocols ---------------------------------------------------------------------------
-
-def parse_protocol(spec) -> tuple[str, tuple[str, ...], int]:
-    """`--protocol` → (simulator protocol, sensors whose coverage counts, positions):
-    'paper-acc' → ('paper', ('acc',), 36), 'paper-mag' → ('paper', ('mag',), 21),
-    'N' → ('random', ('acc', 'mag'), N)."""
-    if spec == "paper-acc":
-        return "paper", ("acc",), 36
-    if spec == "paper-mag":
-        return "paper", ("mag",), 21
-    try:
-        n = int(spec)
-    except (TypeError, ValueError):
-        n = None
-    if n is None or n < 1 or str(spec).strip() != str(n):
-        raise InputError(f"--protocol must be paper-acc, paper-mag or a number of positions (>= 1), got {spec!r}")
-    return "random", ("acc", "mag"), n
-
-
-def protocol_steps(spec) -> list[str]:
-    """What to do for each position of a protocol, in order."""
-    kind, sensors, n = parse_protocol(spec)
-    if kind == "random":
-        return [f"place the unit in a new orientation (spread the {n} over the whole sphere)"] * n
-    per_axis = n // 3
-    east = " and pointing east" if sensors == ("mag",) else ""
-    return [f"about {a}, {360 * k / per_axis:.0f}°: {a} axis horizontal{east}, unit turned "
-            f"{360 * k / per_axis:.0f}° about it" for a in "xyz" for k in range(per_axis)]
-
-
-def coverage(vectors) -> np.ndarray:
-    """(3, 4) positions per quadrant per axis of raw position means (`diagnostics.coverage`)."""
-    from ..core.diagnostics import coverage as count
-
-    return count(np.asarray(vectors, dtype=float).reshape(-1, 3)).astype(int)
-
-
-def format_coverage(counts: np.ndarray, sensor: str) -> str:
-    from ..core.diagnostics import MIN_PER_QUADRANT, coverage_report
-
-    met, cells = coverage_report(counts)
-    short = int(np.maximum(0, MIN_PER_QUADRANT - np.asarray(counts)).sum())
-    verdict = "rule met" if met else f"{short} more needed"
-    return (f"coverage {sensor} (positions per quadrant per axis, the paper asks >= {MIN_PER_QUADRANT}): "
-            f"{cells} — {verdict}")
-
-
-# --- stillness ---------------------------------------------------------------------------
-
-def window_sd(x: np.ndarray, window: int) -> np.ndarray:
-    """Per-axis sample sd (n − window + 1, k) of every window of `window` consecutive rows."""
-    x = np.asarray(x, dtype=float)
-    x = x - x[:1]  # centre: the running sums stay small and exact enough
-    z = np.zeros((1, x.shape[1]))
-    c1 = np.concatenate([z, np.cumsum(x, axis=0)])
-    c2 = np.concatenate([z, np.cumsum(x * x, axis=0)])
-    s1 = c1[window:] - c1[:-window]
-    s2 = c2[window:] - c2[:-window]
-    return np.sqrt(np.maximum(s2 - s1 * s1 / window, 0.0) / (window - 1))
-
-
-def still_windows(gyro, acc, window: int, crit: Stillness):
-    """(ok, gyro_sd, acc_sd): for every window of `window` samples whether it is still,
-    and the largest per-axis sd of each sensor."""
-    g = window_sd(gyro, window).max(axis=1)
-    a = window_sd(acc, window).max(axis=1)
-    return (g <= crit.gyro_sd) & (a <= crit.acc_sd), g, a
-
-
-# --- files -------------------------------------------------------------------------------
 
 def format_rows(batch, burst) -> str:
     """CSV text of the rows of `batch` (a `bridges.Batch`) decoded as `burst`."""
@@ -144,20 +47,6 @@ def format_rows(batch, burst) -> str:
     return "".join(_ROW % tuple(r) for r in cols)
 
 
-def _fsync(f):
-    f.flush()
-    try:
-        os.fsync(f.fileno())
-    except OSError:  # not every file supports fsync (pipes); flushing is what matters most
-        pass
-
-
-def _check_out_dir(path):
-    d = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(d):
-        raise InputError(f"{path}: the directory {d} does not exist; create it or choose another --out")
-
-
 def check_record_args(out, count: int | None, duration: float | None) -> None:
     """Raise `InputError` for a bad --count, --duration or --out (before a port is opened)."""
     if count is not None and count < 1:
@@ -165,28 +54,6 @@ def check_record_args(out, count: int | None, duration: float | None) -> None:
     if duration is not None and not duration > 0:
         raise InputError(f"--duration must be positive seconds, got {duration}")
     _check_out_dir(out)
-
-
-@contextlib.contextmanager
-def _ctrl_c_after():
-    """Hold a Ctrl-C (SIGINT) that arrives inside the block until it ends, then deliver it:
-    rows written and rows counted never disagree. (Only the main thread can set a
-    handler; elsewhere, or with SIGINT ignored, the block runs as it is.)"""
-    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGINT) in (
-            signal.SIG_IGN, None):
-        yield
-        return
-    held = []
-    previous = signal.signal(signal.SIGINT, lambda *a: held.append(a))
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
-    if held:  # deliver it as the handler in place would have
-        if callable(previous):
-            previous(*held[0])  # Python's own raises KeyboardInterrupt
-        else:
-            raise KeyboardInterrupt
 
 
 @dataclasses.dataclass
@@ -230,276 +97,3 @@ def record(bridge, out, *, count: int | None = None, duration: float | None = No
         _fsync(f)
     res.seconds = time.monotonic() - t0
     return res
-
-
-# --- capture -----------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class CaptureResult:
-    done: int  # positions in the file now
-    total: int
-    new: int  # positions captured in this session
-    coverage: dict  # sensor → (3, 4) counts
-
-
-def _position_row(index: int, t, gyro, acc, mag, temp) -> dict:
-    return {"position": index, **{f"acc_{a}": v for a, v in zip("xyz", acc.mean(axis=0))},
-            **{f"mag_{a}": v for a, v in zip("xyz", mag.mean(axis=0))},
-            **{f"gyro_{a}": v for a, v in zip("xyz", gyro.mean(axis=0))},
-            "temp_c": float(np.mean(temp)), "samples": len(acc),
-            "acc_sd": float(acc.std(axis=0, ddof=1).max()), "gyro_sd": float(gyro.std(axis=0, ddof=1).max()),
-            "t_start": float(t[0]), "t_end": float(t[-1])}
-
-
-def _format_position(row: dict) -> str:
-    return ",".join(str(int(row[c])) if c in ("position", "samples") else repr(float(row[c]))
-                    for c in POSITION_COLUMNS) + "\n"
-
-
-def write_positions(path, rows: list[dict]) -> None:
-    """Write a positions CSV (`POSITION_COLUMNS`)."""
-    with open(path, "w", newline="") as f:
-        f.write(",".join(POSITION_COLUMNS) + "\n")
-        f.writelines(_format_position(r) for r in rows)
-
-
-def _existing_positions(path, total: int, say) -> list[dict]:
-    """Rows of a positions file written by an earlier capture; an incomplete last line
-    (the session died while writing it) is cut off."""
-    with open(path, newline="") as f:
-        text = f.read()
-    if not text.strip():
-        return []
-    if not text.endswith("\n"):
-        cut = text.rfind("\n") + 1
-        with open(path, "r+", newline="") as f:
-            f.truncate(len(text[:cut].encode()))
-        say(f"{path}: dropped an incomplete last line (the previous session stopped while writing it)")
-        text = text[:cut]
-    lines = list(csv.reader(text.splitlines()))
-    if not lines or tuple(h.strip() for h in lines[0]) != POSITION_COLUMNS:
-        raise InputError(f"{path}: not a positions file written by jaxcal capture (header "
-                         f"{','.join(lines[0]) if lines else '(none)'}); choose another --out")
-    rows = []
-    for k, cells in enumerate(lines[1:], start=2):
-        if not cells:
-            continue
-        try:
-            row = {c: float(v) for c, v in zip(POSITION_COLUMNS, cells, strict=True)}
-        except ValueError:
-            raise InputError(f"{path}: line {k} is not a complete positions row; fix or delete it, then --resume") from None
-        if not 0 <= row["position"] < total:
-            raise InputError(f"{path}: line {k} holds position {int(row['position'])} but this --protocol has "
-                             f"{total} (0..{total - 1}); is it the same --protocol as the first session?")
-        rows.append(row)
-    return rows
-
-
-_KEYS = ("t", "gyro", "acc", "mag", "temp")
-
-
-def _empty_samples() -> dict:
-    return {k: np.zeros((0, 3) if k in ("gyro", "acc", "mag") else 0) for k in _KEYS}
-
-
-def _wait_still(bridge, n: int, crit: Stillness, need_motion: bool, timeout: float, carry: dict):
-    """Read until `n` consecutive still samples (after motion, if `need_motion`).
-
-    `carry` holds samples already read and not yet looked at (a batch can reach past the
-    window that was averaged; those samples belong to what comes next). Returns the window
-    (t, gyro, acc, mag, temp) and the samples after it. Raises `TimeoutError` with the
-    quietest sd seen after `timeout` s."""
-    buf = carry
-    moved = not need_motion
-    quietest = (math.inf, math.inf)
-    t_start = time.monotonic()
-    while True:
-        if len(buf["t"]) >= n:
-            ok, g, a = still_windows(buf["gyro"], buf["acc"], n, crit)
-            if not moved:
-                bad = np.flatnonzero(~ok)
-                if bad.size:
-                    moved = True
-                    buf = {k: v[bad[0] + 1:] for k, v in buf.items()}
-                    continue  # look again at what follows the motion
-            elif ok.any():
-                i = int(np.argmax(ok))
-                return tuple(buf[k][i:i + n] for k in _KEYS), {k: v[i + n:] for k, v in buf.items()}
-            if moved:  # the quietest window since the motion, for the message if it never settles
-                score = np.maximum(g / crit.gyro_sd, a / crit.acc_sd)
-                j = int(np.argmin(score))
-                if score[j] < max(quietest[0] / crit.gyro_sd, quietest[1] / crit.acc_sd):
-                    quietest = (float(g[j]), float(a[j]))
-            buf = {k: v[len(v) - (n - 1):] for k, v in buf.items()}  # what a later window can still use
-        if time.monotonic() - t_start > timeout:
-            if not moved:
-                raise TimeoutError(f"the unit did not move to the next position within {timeout:g} s")
-            raise TimeoutError(
-                f"the unit was not still for {n} samples within {timeout:g} s (quietest window: gyro sd "
-                f"{quietest[0]:.2f} °/s, limit {crit.gyro_sd:g}; acc sd {quietest[1]:.1f} mg, limit {crit.acc_sd:g})")
-        batch = bridge.read()
-        b = adis.decode_burst(batch.words, gyro_range=bridge.gyro_range)
-        new = {"t": batch.t, "gyro": b.gyro, "acc": b.acc, "mag": b.mag, "temp": b.temp_c}
-        buf = {k: np.concatenate([buf[k], new[k]]) for k in _KEYS}
-
-
-def check_capture_args(protocol, samples: int, still_timeout: float) -> None:
-    """Raise `InputError` for a bad --protocol, --samples or --still-timeout."""
-    parse_protocol(protocol)
-    if samples < 2:
-        raise InputError(f"--samples must be at least 2 (a standard deviation needs two), got {samples}")
-    if not still_timeout > 0:
-        raise InputError(f"--still-timeout must be positive seconds, got {still_timeout}")
-
-
-def captured_positions(out, protocol, *, resume: bool, say=print) -> list[dict]:
-    """The positions already in `out` (with `resume`; an incomplete last line is cut off),
-    or [] for a new session. Refuses to start over a file that holds positions without
-    `resume`. Call it before opening the port, so that a wrong --out fails first."""
-    _check_out_dir(out)
-    if not os.path.exists(out):
-        return []
-    total = parse_protocol(protocol)[2]
-    if resume:
-        return _existing_positions(out, total, say)
-    with open(out) as f:
-        has_rows = len([ln for ln in f.read().splitlines() if ln.strip()]) > 1
-    if has_rows:
-        raise InputError(f"{out} already holds captured positions; pass --resume to continue that session, "
-                         f"or choose another --out")
-    return []
-
-
-def capture(bridge, out, *, protocol, samples: int = 100, resume: bool = False, auto: bool = False,
-            crit: Stillness = Stillness(), still_timeout: float = 60.0, ask=input, say=print,
-            existing: list[dict] | None = None) -> CaptureResult:
-    """Guided capture of the static positions of `protocol` from an open `bridge` into `out`.
-
-    For each position: say what to do, wait for Enter (unless `auto`), wait until `samples`
-    consecutive samples are still, average them and append the row at once (flushed and
-    synced), then show the coverage so far. With `auto` (scripted rigs, tests) there is no
-    prompt: after the first position the unit must move, then settle again. `resume`
-    continues a file from an earlier session: positions already in it are skipped
-    (`existing`: what `captured_positions` returned, if it was already called).
-    Answering `q` at a prompt stops; the file can be resumed."""
-    check_capture_args(protocol, samples, still_timeout)
-    kind, sensors, total = parse_protocol(protocol)
-    steps = protocol_steps(protocol)
-    if total < 9:
-        say(f"note: {total} positions; the nine-parameter model needs at least 9 (the paper uses 21 to 36)")
-    if existing is None:
-        existing = captured_positions(out, protocol, resume=resume, say=say)
-    done = {int(r["position"]) for r in existing}
-    vectors = {s: [[r[f"{s}_{a}"] for a in "xyz"] for r in existing] for s in ("acc", "mag")}
-    todo = [k for k in range(total) if k not in done]
-    res = CaptureResult(len(done), total, 0, {s: coverage(vectors[s]) for s in sensors})
-    if existing:
-        say(f"resuming {out}: {len(done)} of {total} positions already captured")
-        for s in sensors:
-            say(format_coverage(res.coverage[s], s))
-    if not todo:
-        say(f"all {total} positions are captured in {out}")
-        return res
-    mode = "a" if existing else "w"
-    with open(out, mode, newline="") as f:
-        if not existing:
-            f.write(",".join(POSITION_COLUMNS) + "\n")
-            _fsync(f)
-        first = True
-        carry = _empty_samples()
-        for k in todo:
-            step = f"position {k + 1}/{total} ({k}): {steps[k]}"
-            while True:
-                if auto:
-                    say(step)
-                else:
-                    try:
-                        answer = ask(f"{step}; press Enter when it is in place (q to stop) ")
-                    except EOFError:
-                        raise InputError(f"no answer at position {k} (stdin closed); run interactively or pass "
-                                         f"--auto, and continue with --resume") from None
-                    if answer.strip().lower() in ("q", "quit"):
-                        say(f"stopped with {res.done} of {total} positions in {out}; continue with --resume")
-                        return res
-                    bridge.discard_pending()  # samples from while the unit was being placed
-                    carry = _empty_samples()
-                try:
-                    window, carry = _wait_still(bridge, samples, crit, need_motion=auto and not first,
-                                                timeout=still_timeout, carry=carry)
-                    break
-                except TimeoutError as e:
-                    if auto:
-                        raise InputError(f"position {k}: {e}; check the rig, or raise --gyro-sd / --acc-sd; "
-                                         f"continue with --resume") from None
-                    say(f"{e}; try again")
-            row = _position_row(k, *window)
-            with _ctrl_c_after():  # written and counted, or neither
-                f.write(_format_position(row))
-                _fsync(f)
-                res.done += 1
-                res.new += 1
-            first = False
-            for s in ("acc", "mag"):
-                vectors[s].append([row[f"{s}_{a}"] for a in "xyz"])
-            res.coverage = {s: coverage(vectors[s]) for s in sensors}
-            say(f"  captured position {k}: acc ({row['acc_x']:.1f}, {row['acc_y']:.1f}, {row['acc_z']:.1f}) mg, "
-                f"mag ({row['mag_x']:.1f}, {row['mag_y']:.1f}, {row['mag_z']:.1f}) mG, {samples} samples")
-            for s in sensors:
-                say("  " + format_coverage(res.coverage[s], s))
-    say(f"wrote {out}: {res.done} of {total} positions ({res.new} in this session)")
-    return res
-
-
-# --- segmentation ------------------------------------------------------------------------
-
-@dataclasses.dataclass
-class SegmentResult:
-    rows: list  # one dict per position (POSITION_COLUMNS)
-    rejected: list  # lengths (samples) of still intervals too short to average
-    samples: int
-
-
-def find_still_intervals(gyro, acc, *, window: int, crit: Stillness) -> list[tuple[int, int]]:
-    """[start, stop) of every maximal run of samples covered by a still window."""
-    n = len(gyro)
-    if n < window:
-        return []
-    ok, _, _ = still_windows(gyro, acc, window, crit)
-    # a sample is still if any still window covers it: +1 where a window starts, −1 past its end
-    d = np.zeros(n + 1, dtype=int)
-    starts = np.flatnonzero(ok)
-    np.add.at(d, starts, 1)
-    np.add.at(d, starts + window, -1)
-    still = np.cumsum(d[:-1]) > 0
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], still.astype(int), [0]])))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
-
-
-def segment(path, *, window: int = 64, min_samples: int = 100, crit: Stillness = Stillness()) -> SegmentResult:
-    """Find the still intervals of a record file (see the module docstring) and average
-    each one of at least `min_samples` samples into a position."""
-    from ..files.io import read_table
-
-    if window < 2:
-        raise InputError(f"--window must be at least 2 samples, got {window}")
-    if min_samples < window:
-        raise InputError(f"--min-samples ({min_samples}) must be at least --window ({window})")
-    table = read_table(path)
-    need = [f"{s}_{a}" for s in ("gyro", "acc", "mag") for a in "xyz"]
-    missing = [c for c in need if c not in table.header]
-    if missing:
-        raise InputError(f"{table.path}: segment needs the record columns {', '.join(missing)} "
-                         f"(header: {','.join(table.header)}); record with jaxcal record")
-    v = table.numeric(need)
-    gyro, acc, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
-    t = table.numeric(["t"])[:, 0] if table.has("t") else np.arange(len(v), dtype=float)
-    temp = table.numeric(["temp_c"])[:, 0] if table.has("temp_c") else np.full(len(v), np.nan)
-    if not np.isfinite(v).all():
-        raise InputError(f"{table.path}: has NaN or infinite gyro/acc/mag values; remove those rows")
-    rows, rejected = [], []
-    for a, b in find_still_intervals(gyro, acc, window=window, crit=crit):
-        if b - a < min_samples:
-            rejected.append(b - a)
-            continue
-        rows.append(_position_row(len(rows), t[a:b], gyro[a:b], acc[a:b], mag[a:b], temp[a:b]))
-    return SegmentResult(rows, rejected, len(v))

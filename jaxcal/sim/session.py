@@ -90,7 +90,7 @@ def make_session(*, protocol="paper-acc", preset: str = "adis16405-table1", hold
     - `rate`: samples/s (sets the timestamps and the gyro rates of the motion).
     - `noise_sd`: per-sample acc/mag noise sd (the simulator's data-sheet figures by default).
     """
-    from ..device.recording import parse_protocol
+    from ..device.positions import parse_protocol
     from .simulator import protocol_rotations, simulate
 
     sim_protocol, sensors, count = parse_protocol(protocol)
