@@ -268,10 +268,20 @@ def test_check_burst_refuses_mixed_flags_and_bits_outside_a_12_bit_word():
     w = _good(ea=True)
     w[0] ^= adis.EA_BIT
     assert adis.check_burst(w).startswith("EA differs")
-    for k in (10, 11):
-        w = _good()
+    for k, kw in ((10, {}), (11, {}), (10, dict(temp_c=20.0))):
+        w = _good(**kw)
         w[k] = w[k] | 0x1000
-        assert "bits 13:12 set (a 12-bit register)" in adis.check_burst(w)
+        assert "has bits 13:12 set" in adis.check_burst(w)
+
+
+def test_check_burst_takes_temp_sign_extended_to_14_bits():
+    w = _good(temp_c=20.0)  # below 25 °C: a negative code, -36 LSB
+    assert w[10] & 0x0FFF == 0x0FDC and adis.check_burst(w) is None
+    w[10] |= 0x3000  # the same value written as a 14-bit word
+    assert adis.check_burst(w) is None and adis.decode_burst(w).temp_c == pytest.approx(25 - 36 * 0.14)
+    w = _good(temp_c=30.0)  # positive: bits 13:12 may not be set
+    w[10] |= 0x3000
+    assert "not sign-extended" in adis.check_burst(w)
 
 
 def test_check_burst_refuses_every_shift_of_a_reply():

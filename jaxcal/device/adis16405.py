@@ -374,7 +374,8 @@ def check_burst(words, *, gyro_range: int = 300) -> str | None:
 
     1. ND is the same on all 12 words, and so is EA (one burst is one sample; EA mirrors
        DIAG_STAT, which is one register);
-    2. each code fits its word: bits 13:12 of the 12-bit TEMP and AUX_ADC words are 0;
+    2. each code fits its word: bits 13:12 of the 12-bit AUX_ADC word are 0, those of TEMP
+       0 or a sign extension of its bit 11;
     3. supply within `SUPPLY_BAND_V` ± `SUPPLY_MARGIN_V`, unless EA is set;
     4. acc and mag within `RANGE_MARGIN` × their rated range (±18 g, ±2.5 gauss), unless
        EA is set (the IMU flags an overrange in DIAG_STAT, and so sets EA);
@@ -388,9 +389,13 @@ def check_burst(words, *, gyro_range: int = 300) -> str | None:
         return f"ND differs between the words of one burst (set on {_names(nd)})"
     if ea.any() != ea.all():
         return f"EA differs between the words of one burst (set on {_names(ea)})"
-    for k in (10, 11):
-        if w[k] & _UNUSED_12:
-            return f"{BURST_NAMES[k]} word 0x{int(w[k]):04X} has bits 13:12 set (a 12-bit register)"
+    # TEMP: bits 13:12 clear, or a sign extension of bit 11 (a 14-bit copy of the same
+    # value, 0x3FF0 for -16 LSB, is no sign of a shift); AUX_ADC (unsigned): clear
+    hi = int(w[10]) & _UNUSED_12
+    if hi and not (hi == _UNUSED_12 and w[10] & 0x0800):
+        return f"temp word 0x{int(w[10]):04X} has bits 13:12 set and is not sign-extended (a 12-bit register)"
+    if w[11] & _UNUSED_12:
+        return f"aux word 0x{int(w[11]):04X} has bits 13:12 set (a 12-bit unsigned register)"
     b = decode_burst(w, gyro_range=gyro_range)
     flagged = bool(ea[0])
     lo, hi = SUPPLY_BAND_V

@@ -20,8 +20,9 @@ one exchange with these rules (issue 16):
 3. The reply is checked: its length (a shorter one is *truncated*); its first byte (`FF`
    for `61` and `5A 02`; `00` is the documented failure reply, `07` for `5A 01`); for a
    burst, `adis16405.check_burst` (ND and EA the same on all 12 words, the 12-bit words'
-   bits 13:12 clear, supply within 4.75..5.25 V ± 0.1 V and acceleration and field within
-   1.05 × ±18 g and ±2.5 gauss unless EA is set, temperature within −55..100 °C).
+   bits 13:12 clear (or TEMP's sign-extended), supply within 4.75..5.25 V ± 0.1 V and
+   acceleration and field within 1.05 × ±18 g and ±2.5 gauss unless EA is set,
+   temperature within −55..100 °C).
 4. When the first n bytes fail a check, or more bytes follow them at once, the input is
    read until the port has been quiet for one read timeout, and two readings are checked:
    the first n bytes (stray bytes after the reply) and the last n (stray bytes ahead of
