@@ -1,2 +1,4 @@
-"""The device: the ADIS16405's registers and burst (`adis16405`), the serial bridges
-(`bridges`) and recording from a port (`recording`). No JAX here: a recorder starts fast."""
+"""The device: the ADIS16405's registers, burst decoding and plausibility (`adis16405`);
+the serial bridges (`bridges`, which gathers `usb_iss`, `stream`, `ascii` and their common
+`port`); recording (`recording`), static positions (`positions`) and stillness
+(`stillness`). No JAX here: a recorder starts fast (only `positions.coverage` loads it)."""
