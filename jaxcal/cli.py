@@ -29,7 +29,8 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The parser; with `command`, only that subcommand's arguments are built (the others
-    are listed with their help line)."""
+    are listed with their help line; another command's `add_arguments` may import JAX for
+    its choices)."""
     parser = _Parser(prog="jaxcal", description="Calibrate tri-axial magnetometers and accelerometers; tilt-compensated heading.")
     from . import __version__
 
@@ -38,10 +39,11 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     sub.required = True
     for name in COMMANDS:
         mod = importlib.import_module(f"jaxcal._cli.{name}")
-        p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP))
-        if command is None or name == command:
+        p = sub.add_parser(name, help=mod.HELP, description=getattr(mod, "DESCRIPTION", mod.HELP),
+                           formatter_class=getattr(mod, "FORMATTER", argparse.HelpFormatter))
+        if command in (None, name):
             mod.add_arguments(p)
-        p.set_defaults(_run=mod.run)
+        p.set_defaults(_run=mod.run, _uses_jax=getattr(mod, "USES_JAX", True))
     return parser
 
 
@@ -66,9 +68,10 @@ def main(argv=None) -> int:
     argv = _glue_axis_values(list(sys.argv[1:] if argv is None else argv))
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command if command in COMMANDS else None).parse_args(argv)
-    from ._config import enable_compilation_cache
+    if args._uses_jax:  # record and segment load no JAX at all (issue 16)
+        from ._config import enable_compilation_cache
 
-    enable_compilation_cache()
+        enable_compilation_cache()
     try:
         code = args._run(args)
     except BrokenPipeError:  # before OSError, of which it is one

@@ -2,7 +2,10 @@ HELP = "find still intervals in a recording and average them into positions"
 DESCRIPTION = """Find the still intervals of a continuous recording (jaxcal record's CSV): windows of
 --window samples whose gyro and accelerometer sd are under the thresholds. Each interval of at
 least --min-samples samples is averaged into one position of the positions CSV; shorter ones are
-rejected and reported."""
+rejected and reported. Exit codes: 0 positions written; 1 an unexpected internal error (a
+traceback); 2 bad arguments, a file that is not a recording, or no still interval long enough."""
+#: jaxcal.cli: this command computes nothing with JAX.
+USES_JAX = False
 
 
 def add_arguments(p):
@@ -17,7 +20,7 @@ def add_arguments(p):
 
 def run(args):
     from ..errors import InputError
-    from ..device.recording import Stillness, segment, write_positions
+    from ..device.positions import Stillness, segment, write_positions
 
     res = segment(args.file, window=args.window, min_samples=args.min_samples,
                   crit=Stillness(args.gyro_sd, args.acc_sd))

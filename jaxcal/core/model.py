@@ -142,7 +142,7 @@ def residuals_about(base: Params, delta: Params, y_m: Float[Array, "m 3"], refer
     Here r = r(base) + Δr, with Δŷ = ΔM (y − b) + M Δ(y − b) and Δr = Δŷ · (2ŷ + Δŷ) from
     the parameter differences: the rounding of r(base) is the same at every delta, and Δr
     is exact to ε|Δr|. So σ at nearby points can be compared to ε of σ, which is what an
-    interval search on σ needs (`jaxcal.core.thinshell`)."""
+    interval search on σ needs (`jaxcal.core.engines.thinshell`)."""
     a = [base.alpha_yx, base.alpha_zx, base.alpha_zy]
     da = [delta.alpha_yx, delta.alpha_zx, delta.alpha_zy]
     s = [base.sf[..., i] for i in range(3)]
