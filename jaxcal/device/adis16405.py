@@ -97,8 +97,6 @@ BURST_BYTES = 2 * BURST_WORDS
 
 ND_BIT = 0x8000
 EA_BIT = 0x4000
-MASK_14 = 0x3FFF
-MASK_12 = 0x0FFF
 
 #: Data bits of each burst word. SUPPLY_OUT is 14 bits in the data sheet and 12 in ADI's
 #: register map; the data sheet is followed (the two agree below 9.9 V, i.e. always).
@@ -151,7 +149,6 @@ DIAG_FLAGS = {
     1: ("supply_high", "power supply above 5.25 V"),
     0: ("supply_low", "power supply below 4.75 V"),
 }
-DIAG_BITS = {name: 1 << bit for bit, (name, _) in DIAG_FLAGS.items()}
 
 
 def decode_diag(value: int) -> tuple[str, ...]:
