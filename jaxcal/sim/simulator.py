@@ -16,6 +16,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..core import model
@@ -109,21 +111,18 @@ def _rz(a):
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def rotation(yaw_deg, pitch_deg, roll_deg) -> np.ndarray:
-    """Body-to-navigation rotation C = Rz(yaw) · Ry(pitch) · Rx(roll), vectorised: (..., 3, 3)."""
-    y, p, r = (np.radians(np.asarray(a, dtype=float)) for a in (yaw_deg, pitch_deg, roll_deg))
-    cy, sy, cp, sp, cr, sr = np.cos(y), np.sin(y), np.cos(p), np.sin(p), np.cos(r), np.sin(r)
-    C = np.empty(np.broadcast(y, p, r).shape + (3, 3))
-    C[..., 0, 0] = cy * cp
-    C[..., 0, 1] = cy * sp * sr - sy * cr
-    C[..., 0, 2] = cy * sp * cr + sy * sr
-    C[..., 1, 0] = sy * cp
-    C[..., 1, 1] = sy * sp * sr + cy * cr
-    C[..., 1, 2] = sy * sp * cr - cy * sr
-    C[..., 2, 0] = -sp
-    C[..., 2, 1] = cp * sr
-    C[..., 2, 2] = cp * cr
-    return C
+def rotation(yaw_deg, pitch_deg, roll_deg):
+    """Body-to-navigation rotation C = Rz(yaw) · Ry(pitch) · Rx(roll), vectorised: (..., 3, 3).
+    numpy in, numpy out; JAX arrays (or tracers) in, JAX out — so attitudes can be optimised
+    with `jax.grad` (see `examples/differentiable.py`)."""
+    xp = jnp if any(isinstance(a, jax.Array) for a in (yaw_deg, pitch_deg, roll_deg)) else np
+    y, p, r = xp.broadcast_arrays(*(xp.radians(xp.asarray(a, dtype=float)) for a in (yaw_deg, pitch_deg, roll_deg)))
+    cy, sy, cp, sp, cr, sr = xp.cos(y), xp.sin(y), xp.cos(p), xp.sin(p), xp.cos(r), xp.sin(r)
+    return xp.stack([
+        xp.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], axis=-1),
+        xp.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], axis=-1),
+        xp.stack([-sp, cp * sr, cp * cr], axis=-1),
+    ], axis=-2)
 
 
 def euler(C: np.ndarray):
