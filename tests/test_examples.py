@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import pathlib
+import re
 import subprocess
 import sys
 
@@ -13,13 +14,14 @@ from conftest import HANG_GUARD_S
 
 EXAMPLES = pathlib.Path(__file__).resolve().parent.parent / "examples"
 
-#: The examples issue 7 asks for, and what each one needs.
+#: The examples the issues ask for (7, and 19's differentiable one), and what each shows.
 EXPECTED = {
     "calibrate_file.py": "jaxcal.calibrate",
     "compare_strategies.py": "jaxcal.calibrate (every method)",
     "posterior_corner.py": "jaxcal.apps.posterior (jaxcal posterior)",
     "batch_units.py": "jaxcal.apps.batch (jaxcal batch)",
     "record_from_serial.py": "jaxcal.device.recording and jaxcal.sim.emulator (jaxcal record)",
+    "differentiable.py": "jaxcal.fit under jax.grad: heading sensitivity and a gradient-based design",
 }
 
 
@@ -37,6 +39,17 @@ def test_example_runs(name, tmp_path):
                           timeout=HANG_GUARD_S, env=env)
     assert proc.returncode == 0, f"{name} failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}"
     assert proc.stdout.strip(), f"{name} printed nothing"
+    CHECKS.get(name, lambda out: None)(proc.stdout)
+
+
+def _design_lowers_the_heading_sd(out):
+    m = re.search(r"random attitudes ([\d.]+) deg -> after \d+ gradient steps ([\d.]+) deg", out)
+    assert m, out
+    assert float(m.group(2)) < float(m.group(1)) / 2, m.group(0)
+
+
+#: What an example's output must show, beyond running.
+CHECKS = {"differentiable.py": _design_lowers_the_heading_sd}
 
 
 def test_calibrate_file_writes_a_loadable_calibration(tmp_path):
@@ -62,3 +75,4 @@ def test_batch_units_input_file_gives_jaxcal_batch_the_same_results(tmp_path, ru
         ours, theirs = a.read().splitlines(), b.read().splitlines()
     assert len(ours) == 13 and [r.split(",")[0] for r in ours[1:]] == [f"SN{1000 + i}" for i in range(12)]
     assert ours == theirs
+
