@@ -5,7 +5,9 @@
 Cold: an empty cache directory (JAX traces, lowers and compiles). Warm: the same command
 again, with JAX's persistent compilation cache and jaxcal's export cache filled (the CLI
 enables both by default in the user cache directory). The floor is the time to start
-Python and import jax, measured in the same run. Goal: warm <= 2 s.
+Python and import jax, measured in the same run. Goal (issue 13): warm <= 1.5 x the floor
+(`import jaxcal` and the CLI load only what the command uses: no emcee, Dask, emulator or
+matplotlib for `calibrate`; the loaded modules are listed).
 """
 
 from __future__ import annotations
@@ -48,7 +50,20 @@ def main():
     print(f"jaxcal calibrate --method {a.method}, 36 positions, median of {a.repeat} runs:")
     print(f"  python + import jax (floor): {med(floor):6.2f} s")
     print(f"  cold (empty caches):         {med(cold):6.2f} s   ({med(cold) / med(floor):.2f}x floor)")
-    print(f"  warm (caches filled):        {med(warm):6.2f} s   ({med(warm) / med(floor):.2f}x floor; goal <= 2 s)")
+    print(f"  warm (caches filled):        {med(warm):6.2f} s   ({med(warm) / med(floor):.2f}x floor; goal <= 1.5x)")
+    probe = ("import runpy, sys; sys.argv = ['jaxcal'] + sys.argv[1:]; "
+             "import jaxcal.cli as c; c.main(sys.argv[1:]); "
+             "print(' '.join(m for m in ('emcee', 'matplotlib', 'distributed', 'dask', 'jaxcal.sim.emulator', "
+             "'jaxcal.apps.posterior') if m in sys.modules), file=sys.stderr)")
+    with tempfile.TemporaryDirectory() as d:
+        env = dict(os.environ, JAXCAL_CACHE_DIR=os.path.join(d, "cache"))
+        csv = os.path.join(d, "acc.csv")
+        subprocess.run([sys.executable, "-m", "jaxcal", "simulate", "--sensor", "acc", "--seed", "1", "--out", csv],
+                       env=env, check=True, stdout=subprocess.DEVNULL)
+        p = subprocess.run([sys.executable, "-c", probe, "calibrate", csv, "--reference", "1000"], env=env,
+                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, check=True)
+    loaded = p.stderr.strip().splitlines()[-1] if p.stderr.strip() else ""
+    print(f"  heavy modules loaded by calibrate: {loaded or 'none'}")
 
 
 if __name__ == "__main__":

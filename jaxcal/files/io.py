@@ -260,16 +260,26 @@ def save_json(path, obj) -> None:
         f.write(text)
 
 
-def load_calibration(path) -> dict:
-    """Load a calibration JSON and check its format, version and every contract key."""
+def read_json(path):
+    """The JSON value in the file `path`; a missing or unparsable file is an `InputError`."""
     path = os.fspath(path)
     try:
         with open(path) as f:
-            rec = json.load(f)
+            return json.load(f)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except json.JSONDecodeError as e:
         raise InputError(f"{path}: not valid JSON ({e})") from None
+
+
+def load_calibration(path) -> dict:
+    """Load a calibration JSON and check its format, version and every contract key."""
+    return check_calibration(read_json(path), os.fspath(path))
+
+
+def check_calibration(rec, path: str) -> dict:
+    """`rec` if it is a calibration object (format, version, every contract key, nine finite
+    parameters), else an `InputError` that starts with `path` (a file, or where in one)."""
     if not isinstance(rec, dict):
         raise InputError(f"{path}: expected a JSON object")
     if rec.get("format") != CALIBRATION_FORMAT:

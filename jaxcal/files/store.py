@@ -78,9 +78,7 @@ def _check(rec, where: str) -> str:
     if fmt != io.CALIBRATION_FORMAT:
         raise InputError(f"{where}: format is {fmt!r}; the store keeps {io.CALIBRATION_FORMAT!r} or "
                          f"{COMPASS_FORMAT!r} calibrations")
-    missing = [k for k in io.CALIBRATION_KEYS if k not in rec]
-    if missing:
-        raise InputError(f"{where}: missing key(s) {', '.join(missing)}")
+    io.check_calibration(rec, where)
     return rec.get("sensor") or "sensor"
 
 
@@ -105,13 +103,7 @@ def add(store_dir, calibration, unit: str, *, date=None, source: str | None = No
     unit = str(unit).strip()
     if isinstance(calibration, (str, os.PathLike)):
         source = source or os.fspath(calibration)
-        try:
-            with open(calibration) as f:
-                calibration = json.load(f)
-        except FileNotFoundError:
-            raise InputError(f"{calibration}: no such file") from None
-        except json.JSONDecodeError as e:
-            raise InputError(f"{calibration}: not a calibration JSON ({e})") from None
+        calibration = io.read_json(calibration)
     sensor = _check(calibration, source or f"unit {unit}")
     when = date if isinstance(date, dt.datetime) else (parse_date(date) if date else dt.datetime.now(dt.UTC))
     when = when if when.tzinfo else when.replace(tzinfo=dt.UTC)

@@ -10,13 +10,11 @@ importing this package — the CLI's `--format` choices — loads no JAX).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 
 import numpy as np
 
-from ...core.conventions import PARAM_KEYS
 from ...errors import InputError
 from .. import io
 
@@ -96,20 +94,6 @@ def _sensor(rec: dict, where: str) -> Sensor:
                   bias=np.asarray(params.bias), reference=float(rec["reference"]), record=rec)
 
 
-def _check_sensor_record(rec, where: str) -> None:
-    """The checks of `io.load_calibration` on a calibration object inside another file."""
-    if not isinstance(rec, dict) or rec.get("format") != io.CALIBRATION_FORMAT:
-        raise InputError(f"{where}: expected a {io.CALIBRATION_FORMAT!r} object")
-    missing = [k for k in io.CALIBRATION_KEYS if k not in rec]
-    if missing:
-        raise InputError(f"{where}: missing key(s) {', '.join(missing)}")
-    params = rec["params"]
-    bad = [k for k in PARAM_KEYS if not isinstance(params, dict) or isinstance(params.get(k), bool)
-           or not isinstance(params.get(k), (int, float)) or not math.isfinite(params[k])]
-    if bad:
-        raise InputError(f"{where}: params {', '.join(bad)} missing or not finite numbers")
-
-
 def _rotation(obj, where: str) -> np.ndarray:
     try:
         r = np.asarray(obj["matrix"], dtype=float)
@@ -136,14 +120,10 @@ def load(path) -> Sensor | Compass:
         what = "a batch results CSV" if first.startswith("unit,") else "a CSV or other non-JSON file"
         raise InputError(f"{path}: {what}, not a calibration; pass a calibration JSON "
                          f"(jaxcal calibrate --json, or one file of jaxcal batch --json-dir)")
-    try:
-        with open(path) as f:
-            rec = json.load(f)
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from None
+    rec = io.read_json(path)
     fmt = rec.get("format") if isinstance(rec, dict) else None
     if fmt == io.CALIBRATION_FORMAT:
-        return _sensor(io.load_calibration(path), path)
+        return _sensor(io.check_calibration(rec, path), path)
     if fmt == COMPASS_FORMAT:
         return _compass(rec, path)
     if fmt == "jaxcal.posterior":
@@ -159,7 +139,7 @@ def _compass(rec: dict, path: str) -> Compass:
     if missing:
         raise InputError(f"{path}: missing key(s) {', '.join(missing)}")
     for s in ("acc", "mag"):
-        _check_sensor_record(rec[s], f"{path}: {s}")
+        io.check_calibration(rec[s], f"{path}: {s}")
     acc, mag = _sensor(rec["acc"], path), _sensor(rec["mag"], path)
     acc = dataclasses.replace(acc, sensor=acc.sensor or "acc")
     mag = dataclasses.replace(mag, sensor=mag.sensor or "mag")
