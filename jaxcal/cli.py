@@ -17,7 +17,7 @@ import sys
 from .errors import InputError
 
 COMMANDS = ("simulate", "calibrate", "compare", "heading", "posterior", "batch",
-            "record", "capture", "segment", "demo")
+            "record", "capture", "segment", "demo", "compass")
 
 
 class _Parser(argparse.ArgumentParser):

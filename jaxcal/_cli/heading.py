@@ -9,6 +9,8 @@ def add_arguments(p):
     p.add_argument("file", metavar="FILE.csv")
     p.add_argument("--acc-cal", metavar="A.json", help="accelerometer calibration JSON")
     p.add_argument("--mag-cal", metavar="M.json", help="magnetometer calibration JSON")
+    p.add_argument("--compass", metavar="C.json",
+                   help="compass JSON of jaxcal compass (both sensors, alignment, body): adds heading_sd_deg")
     p.add_argument("--uncalibrated", action="store_true", help="use the raw readings (no calibration)")
     p.add_argument("--declination", type=float, default=None, metavar="DEG", help="magnetic declination, positive east (default 0)")
     g = p.add_mutually_exclusive_group()
@@ -66,6 +68,8 @@ def run(args):
     from ..errors import InputError
     from ..files.io import read_pairs, write_csv
 
+    if args.compass:
+        return run_compass(args)
     if args.uncalibrated and (args.acc_cal or args.mag_cal):
         raise InputError("give --uncalibrated or calibration files, not both")
     if not args.uncalibrated and not (args.acc_cal and args.mag_cal):
@@ -95,5 +99,44 @@ def run(args):
     from ..apps.posterior import heading_columns
 
     cols.update(heading_columns(args, *raw, declination_deg=decl))  # {} without --*-posterior
+    write_csv(args.out or sys.stdout, cols)
+    return 0
+
+
+def run_compass(args):
+    """heading --compass: the compass model of a compass JSON, with the predicted heading sd
+    of its calibration per row."""
+    import sys
+    import warnings
+
+    import numpy as np
+
+    from ..apps.compass import compass_attitude
+    from ..errors import InputError
+    from ..files.compass_json import load_compass
+    from ..files.io import read_pairs, write_csv
+
+    other = [o for o, v in (("--acc-cal", args.acc_cal), ("--mag-cal", args.mag_cal), ("--uncalibrated", args.uncalibrated),
+                            ("--axes", args.axes), ("--convention paper", args.convention == "paper"),
+                            ("--acc-posterior", args.acc_posterior), ("--mag-posterior", args.mag_posterior)) if v]
+    if other:
+        raise InputError(f"--compass holds both calibrations and the axes; do not also give {', '.join(other)}")
+    rec = load_compass(args.compass)
+    decl = declination(args)
+    if rec["body"].get("heading_offset_deg") is not None and decl:
+        raise InputError(f"{args.compass}: its heading offset (from known azimuths) already includes the declination; "
+                         "do not also give one")
+    acc, mag, ids, dropped = read_pairs(args.file, drop_invalid=args.drop_invalid)
+    if dropped:
+        print(f"jaxcal heading: {dropped} invalid row(s) left out (NaN rows, or out of their position means)", file=sys.stderr)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pitch, roll, psi, sd = compass_attitude(rec, acc, mag, declination_deg=decl, path=args.compass)
+    for w in caught:
+        print(f"jaxcal heading: warning: {w.message}", file=sys.stderr)
+    if ids is not None and np.all(ids == np.round(ids)):
+        ids = ids.astype(np.int64)
+    cols = {"position": ids} if ids is not None else {}
+    cols.update({"pitch_deg": pitch, "roll_deg": roll, "heading_deg": psi, "heading_sd_deg": sd})
     write_csv(args.out or sys.stdout, cols)
     return 0

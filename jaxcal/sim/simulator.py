@@ -21,7 +21,7 @@ import numpy as np
 from ..core import model
 from ..apps.heading import parse_axes
 
-PROTOCOLS = ("paper", "random", "heading-sweep")
+PROTOCOLS = ("paper", "random", "heading-sweep", "pointer-runs", "azimuth-sweep", "compass")
 PRESETS = ("adis16405-table1", "adis16405-random")
 SENSORS = ("acc", "mag", "both")
 UNITS = {"acc": "mg", "mag": "mG"}
@@ -76,9 +76,17 @@ class Simulation:
     field: Field
     samples: int
     seed: int
+    #: The magnetometer triad's rotation R (true mag = R · v before the axis mapping) and
+    #: the body misalignment R_b (v_body = R_b · v_sensor assembly); identity when not asked.
+    triad_rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
+    body_rotation: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(3))
+    #: Per position: pointer-run label (−1: not in a run) and known azimuth (deg, NaN: none).
+    run: np.ndarray | None = None
+    azimuth_deg: np.ndarray | None = None
 
     def columns(self) -> dict[str, np.ndarray]:
-        """The CSV columns: `position`, the sensor columns, and the true attitude."""
+        """The CSV columns: `position`, the sensor columns, `run` and `azimuth_deg` where the
+        protocol has them, and the true attitude."""
         cols = {"position": self.position}
         for s in ("acc", "mag"):
             v = getattr(self, s)
@@ -86,6 +94,10 @@ class Simulation:
                 for k, axis in enumerate("xyz"):
                     cols[f"{s}_{axis}"] = v[:, k]
         rows = self.position
+        if self.run is not None:
+            cols["run"] = self.run[rows]
+        if self.azimuth_deg is not None:
+            cols["azimuth_deg"] = self.azimuth_deg[rows]
         cols["yaw_deg"] = self.yaw_deg[rows]
         cols["pitch_deg"] = self.pitch_deg[rows]
         cols["roll_deg"] = self.roll_deg[rows]
@@ -174,6 +186,40 @@ def paper_rotations(per_axis: int, rng, jitter_deg: float = 2.0) -> np.ndarray:
     return np.array(out)
 
 
+def pointer_runs(rng, runs: int = 2, per_run: int = 8, max_pitch_deg: float = 30.0):
+    """Pointer runs: per run the forward (body x) axis held at one random azimuth and
+    elevation while the body rolls about it in `per_run` equal steps. Returns rotations
+    (runs·per_run, 3, 3) and run labels."""
+    yaw = rng.uniform(0.0, 360.0, runs)
+    pitch = rng.uniform(-max_pitch_deg, max_pitch_deg, runs)
+    phase = rng.uniform(0.0, 360.0, runs)
+    att = np.array([(yaw[k], pitch[k], phase[k] + 360.0 * i / per_run) for k in range(runs) for i in range(per_run)])
+    return rotation(att[:, 0], att[:, 1], att[:, 2]), np.repeat(np.arange(runs), per_run)
+
+
+def _sweep_attitudes():
+    tilts = [(0.0, 0.0), (0.0, 20.0), (20.0, 0.0), (20.0, 20.0)]
+    yaw = np.arange(16) * 22.5
+    return np.array([(y, p, r) for p, r in tilts for y in yaw])
+
+
+def compass_rotations(protocol: str, positions: int | None, rng, runs: int = 2, per_run: int = 8):
+    """(rotations, run labels or None, azimuths or None) of the compass protocols:
+    `pointer-runs` (`runs` runs of `per_run`), `azimuth-sweep` (random positions, then the
+    heading-sweep attitudes with their azimuths known) and `compass` (random positions,
+    then the pointer runs)."""
+    free = _random_rotations(rng, 36 if positions is None else positions)
+    if protocol == "pointer-runs":
+        return (*pointer_runs(rng, runs, per_run), None)
+    if protocol == "compass":
+        C, lab = pointer_runs(rng, runs, per_run)
+        return np.concatenate([free, C]), np.concatenate([np.full(len(free), -1), lab]), None
+    att = _sweep_attitudes()
+    C = rotation(att[:, 0], att[:, 1], att[:, 2])
+    az = np.concatenate([np.full(len(free), np.nan), att[:, 0]])
+    return np.concatenate([free, C]), None, az
+
+
 def protocol_rotations(protocol: str, sensor: str, positions: int | None, rng) -> np.ndarray:
     """Body-to-navigation rotations (m, 3, 3) of a protocol."""
     # `positions or default` would turn 0 into the default and a negative count into an
@@ -192,9 +238,7 @@ def protocol_rotations(protocol: str, sensor: str, positions: int | None, rng) -
     if protocol == "heading-sweep":
         if positions is not None:
             raise ValueError("heading-sweep has a fixed set of 64 positions; do not pass --positions")
-        tilts = [(0.0, 0.0), (0.0, 20.0), (20.0, 0.0), (20.0, 20.0)]
-        yaw = np.arange(16) * 22.5
-        att = np.array([(y, p, r) for p, r in tilts for y in yaw])
+        att = _sweep_attitudes()
         return rotation(att[:, 0], att[:, 1], att[:, 2])
     raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
 
@@ -237,6 +281,11 @@ def simulate(
     axes: str = "+X+Y+Z",
     params: dict | None = None,
     rotations: np.ndarray | None = None,
+    mag_axes: str | None = None,
+    body_rotation_deg=0.0,
+    triad_rotation_vector_deg=None,
+    runs: int = 2,
+    per_run: int = 8,
 ) -> Simulation:
     """Simulate one session.
 
@@ -253,7 +302,14 @@ def simulate(
     - `nonlinearity`: c of the per-axis error y_i + c · y_i·|y_i| / |y| (unmodelled).
     - `triad_rotation_deg`: size of a fixed random rotation of the magnetometer triad
       against the accelerometer triad (unmodelled; drawn with `seed`).
-    - `axes`: sensor-to-body mapping (see `jaxcal.apps.heading`).
+    - `axes`: sensor-to-body mapping (see `jaxcal.apps.heading`); `mag_axes`: the
+      magnetometer's own mapping when it is mounted differently (default: `axes`).
+    - `body_rotation_deg`: misalignment of the sensor assembly against the body: a size
+      (random axis, drawn from the seed) or a rotation vector [rx, ry, rz] in degrees.
+    - `triad_rotation_vector_deg`: the triad rotation as a rotation vector (degrees),
+      instead of `triad_rotation_deg`'s random axis.
+    - compass protocols: `pointer-runs`, `azimuth-sweep` and `compass` (see
+      `compass_rotations`; `runs` runs of `per_run` rolls), paired acc and mag positions.
     """
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
@@ -272,23 +328,37 @@ def simulate(
     truth = {s: truth[s] for s in sensors}
     triad_axis = rng.normal(size=3)  # drawn always, so the seed fixes the rest of the draws
     R_mag = _axis_angle(triad_axis / np.linalg.norm(triad_axis), math.radians(triad_rotation_deg))
-    if rotations is None:
+    if triad_rotation_vector_deg is not None:
+        R_mag = _rotvec(triad_rotation_vector_deg)
+    # Draws of the compass options come from their own generator: the other draws of a
+    # seed stay what they were before these options existed.
+    rng15 = np.random.default_rng([seed, 15])
+    if np.ndim(body_rotation_deg) == 0:
+        axis = rng15.normal(size=3)
+        R_body = _axis_angle(axis / np.linalg.norm(axis), math.radians(float(body_rotation_deg)))
+    else:
+        R_body = _rotvec(body_rotation_deg)
+    run = azimuth = None
+    if rotations is None and protocol in ("pointer-runs", "azimuth-sweep", "compass"):
+        C, run, azimuth = compass_rotations(protocol, positions, rng15, runs, per_run)
+    elif rotations is None:
         C = protocol_rotations(protocol, "mag" if sensor == "mag" else "acc", positions, rng)
     else:
         C = np.asarray(rotations, dtype=float)
     m = C.shape[0]
     yaw, pitch, roll = euler(C)
     A = parse_axes(axes)  # body = A · sensor  →  sensor = Aᵀ · body
+    A_of = {"acc": A, "mag": A if mag_axes is None else parse_axes(mag_axes)}
     ref = {"acc": GRAVITY_MG, "mag": field.magnitude}
     nav = {"acc": np.array([0.0, 0.0, -GRAVITY_MG]), "mag": field.ned()}
     noise = {s: DATASHEET[s]["noise_sd"] for s in ("acc", "mag")}
     noise.update(noise_sd or {})
     out = {"acc": None, "mag": None}
     for s in sensors:
-        body = np.einsum("mji,j->mi", C, nav[s])  # Cᵀ · v_nav
+        body = np.einsum("mji,j->mi", C, nav[s]) @ R_body  # R_bᵀ Cᵀ v_nav: the sensor assembly
         if s == "mag":
             body = body @ R_mag.T
-        true = body @ A  # sensor frame
+        true = body @ A_of[s]  # sensor frame
         if nonlinearity:
             true = true + nonlinearity * true * np.abs(true) / ref[s]
         raw = np.asarray(model.invert(truth[s], true))
@@ -299,6 +369,13 @@ def simulate(
     return Simulation(
         acc=out["acc"], mag=out["mag"], position=position, yaw_deg=yaw, pitch_deg=pitch, roll_deg=roll,
         truth=truth, reference={s: ref[s] for s in sensors}, noise_sd={s: noise[s] for s in sensors},
-        field=field, samples=samples, seed=seed,
+        field=field, samples=samples, seed=seed, triad_rotation=R_mag, body_rotation=R_body, run=run,
+        azimuth_deg=azimuth,
     )
+
+
+def _rotvec(v_deg) -> np.ndarray:
+    v = np.radians(np.asarray(v_deg, dtype=float))
+    a = float(np.linalg.norm(v))
+    return np.eye(3) if a == 0 else _axis_angle(v / a, a)
 
