@@ -387,3 +387,41 @@ def test_nonlinear_terms_are_zero_within_4_sd_when_absent(session):
     assert f.converged and f.to_json()["nonlinear"] is not None
     z = z_scores(f, truth_of(session), true_runs(session, 2))
     assert max(abs(v) for v in z.values()) < 4
+
+
+@pytest.mark.statistical  # long rather than statistical: two more layouts to compile
+def test_dip_fixed_and_given_an_igrf_prior(session, write_columns, run_cli, tmp_path):
+    kw = dict(gravity=1000.0, field=session.field.magnitude, run=session.run, noise_sd=NOISE)
+    f = fit_compass(session.acc, session.mag, dip=66.0, **kw)
+    assert "dip" not in f.names and abs(math.degrees(float(f.compass.dip)) - 66.0) < 1e-12
+    g = fit_compass(session.acc, session.mag, dip_prior=(66.0, 0.5), **kw)
+    assert g.layout.dip == "prior"
+    for h in (f, g):
+        z = z_scores(h, truth_of(session), true_runs(session, 2))
+        assert max(abs(v) for v in z.values()) < 4
+    # The IGRF prior from the command line (the paper's site: inclination about 66°).
+    path = write_columns("s.csv", session.columns())
+    code, out, err = run_cli("compass", path, "--acc-reference", 1000, "--mag-reference", "igrf", "--dip", "igrf",
+                             "--lat", 50.1, "--lon", 14.39, "--date", "2011-09-09", "--acc-noise-sd", 0.9,
+                             "--mag-noise-sd", 0.125, "--json", tmp_path / "c.json")
+    assert code == 0, err
+    assert "field from IGRF" in out and "(prior)" in out
+    assert load_compass(tmp_path / "c.json")["diagnostics"]["dip_mode"] == "prior"
+
+
+@pytest.mark.statistical  # long rather than statistical: compiles the vmapped fit
+def test_batch_equals_the_single_unit_fits(session, fit):
+    from jaxcal.apps.compass_batch import BATCH_COLUMNS, fit_compass_batch
+
+    other = simulate(seed=4)
+    res = fit_compass_batch(np.stack([session.acc, other.acc]), np.stack([session.mag, other.mag]), gravity=1000.0,
+                            field=session.field.magnitude, run=session.run, noise_sd=NOISE)
+    assert res.converged.all() and res.names == fit.names
+    np.testing.assert_allclose(res.theta[0], fit.theta, atol=1e-7)
+    np.testing.assert_allclose(res.heading_sd_grid[0], fit.heading_sd_grid, rtol=1e-5)
+    single = fit_compass(other.acc, other.mag, gravity=1000.0, field=session.field.magnitude, run=session.run,
+                         noise_sd=NOISE)
+    np.testing.assert_allclose(res.theta[1], single.theta, atol=1e-7)
+    rows = res.rows()
+    assert list(rows[0]) == list(BATCH_COLUMNS) and rows[0]["flags"] == ""
+    assert res.flags(heading_sd_limit_deg=1e-3) == ["heading_sd", "heading_sd"]

@@ -17,7 +17,10 @@ def add_arguments(p):
     p.add_argument("--per-sample", action="store_true", help="write every sample with its position index instead of the means")
     p.add_argument("--nonlinearity", type=float, default=0.0, help="unmodelled per-axis quadratic error c: y + c*y*|y|/|y_ref|")
     p.add_argument("--triad-rotation-deg", type=float, default=0.0, help="unmodelled rotation of the mag triad against the acc triad")
+    p.add_argument("--body-rotation-deg", type=float, default=0.0,
+                   help="misalignment of the sensors against the body (random axis), for the compass protocols")
     p.add_argument("--axes", default="+X+Y+Z", help="sensor-to-body axis mapping, e.g. -Y+X+Z")
+    p.add_argument("--mag-axes", default=None, help="the magnetometer's own axis mapping when mounted differently (default: --axes)")
     p.add_argument("--truth", metavar="TRUTH.json", help="also write the true parameters")
     p.add_argument("--out", required=True, metavar="FILE.csv")
 
@@ -29,7 +32,8 @@ def run(args):
 
     sim = simulate(preset=args.preset, sensor=args.sensor, protocol=args.protocol, positions=args.positions,
                    seed=args.seed, samples=args.samples, per_sample=args.per_sample,
-                   nonlinearity=args.nonlinearity, triad_rotation_deg=args.triad_rotation_deg, axes=args.axes)
+                   nonlinearity=args.nonlinearity, triad_rotation_deg=args.triad_rotation_deg, axes=args.axes,
+                   body_rotation_deg=args.body_rotation_deg, mag_axes=args.mag_axes)
     write_csv(args.out, sim.columns())
     if args.truth:
         save_json(args.truth, {
@@ -38,6 +42,7 @@ def run(args):
                       "declination_deg": sim.field.declination_deg},
             "sensors": {s: {"params": model.to_dict(p), "reference": sim.reference[s], "noise_sd": sim.noise_sd[s]}
                         for s, p in sim.truth.items()},
+            "triad_rotation_matrix": sim.triad_rotation.tolist(), "body_rotation_matrix": sim.body_rotation.tolist(),
         })
     n = int(sim.position.max()) + 1
     print(f"wrote {args.out}: {n} positions x {args.samples} samples ({args.sensor}, {args.protocol}, seed {args.seed})")
