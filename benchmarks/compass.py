@@ -108,7 +108,7 @@ def main(argv=None):
         th = jnp.asarray(two.theta[u])
         data = cp.Data(jnp.asarray(acc[u]), jnp.asarray(mag[u]), jnp.asarray(run, jnp.int32), jnp.zeros(len(run)),
                        jnp.zeros(len(run), bool), jnp.asarray([noise["acc"], noise["mag"]]), jnp.asarray(0.0),
-                       jnp.asarray([0.0, 1.0]), jnp.asarray(cp.KINDS_ALL))
+                       jnp.asarray([0.0, 0.0]), jnp.asarray(cp.KINDS_ALL))
         W = wfn(th, c, lay, data)
         return th, (c, lay, data, W, jnp.ones(lay.size, bool), th)
 

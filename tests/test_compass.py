@@ -59,7 +59,8 @@ def z_scores(fit, truth, runs):
     for i, n in enumerate(names):
         if n.endswith(".heading") or n == "heading_offset":
             d[i] = math.remainder(d[i], 2 * math.pi)
-    return dict(zip(names, d / np.sqrt(np.diag(fit.cov))))
+    sd = np.sqrt(np.diag(fit.cov))
+    return {n: x / s for n, x, s in zip(names, d, sd) if s > 0}  # sd 0: held (a fixed dip)
 
 
 @pytest.fixture(scope="module")
@@ -393,9 +394,9 @@ def test_nonlinear_terms_are_zero_within_4_sd_when_absent(session):
 def test_dip_fixed_and_given_an_igrf_prior(session, write_columns, run_cli, tmp_path):
     kw = dict(gravity=1000.0, field=session.field.magnitude, run=session.run, noise_sd=NOISE)
     f = fit_compass(session.acc, session.mag, dip=66.0, **kw)
-    assert "dip" not in f.names and abs(math.degrees(float(f.compass.dip)) - 66.0) < 1e-12
+    assert f.sd()["dip"] == 0.0 and abs(math.degrees(float(f.compass.dip)) - 66.0) < 1e-12
     g = fit_compass(session.acc, session.mag, dip_prior=(66.0, 0.5), **kw)
-    assert g.layout.dip == "prior"
+    assert g.dip_mode == "prior" and g.sd()["dip"] < 0.5
     for h in (f, g):
         z = z_scores(h, truth_of(session), true_runs(session, 2))
         assert max(abs(v) for v in z.values()) < 4

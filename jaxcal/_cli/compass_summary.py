@@ -33,7 +33,7 @@ def print_summary(fit, path):
               + " (about the forward axis: not observable, 0)")
     if lay.fit_offset:
         print("  heading offset [deg]: " + _pm(math.degrees(float(c.heading_offset)), sd.get("heading_offset")))
-    print("  dip [deg]: " + _pm(math.degrees(float(c.dip)), sd.get("dip")) + f" ({lay.dip}); field {float(c.field):.6g} ({fit.field_source})")
+    print("  dip [deg]: " + _pm(math.degrees(float(c.dip)), sd.get("dip")) + f" ({fit.dip_mode}); field {float(c.field):.6g} ({fit.field_source})")
     r = fit.residual_rms
     parts = [f"acc norm {r['acc_norm']:.3g}", f"mag norm {r['mag_norm']:.3g}", f"dip {r['dip_deg']:.3g} deg"]
     if r["pointing_deg"] is not None:

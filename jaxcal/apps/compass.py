@@ -75,6 +75,7 @@ class CompassFit:
 
     compass: cm.Compass
     layout: cp.Layout
+    dip_mode: str
     theta: np.ndarray
     cov: np.ndarray
     names: list
@@ -199,6 +200,8 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
     """
     if strategy not in STRATEGIES:
         raise ValueError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
+    if not (dip == "free" or isinstance(dip, (int, float))):
+        raise ValueError(f"dip must be 'free' or an inclination in degrees, got {dip!r}")
     acc, mag = _rows(acc, "acc"), _rows(mag, "mag")
     if len(acc) != len(mag):
         raise InputError(f"acc has {len(acc)} rows but mag has {len(mag)}: the compass needs paired rows")
@@ -241,7 +244,9 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
         dip_mode, dip_value = "free", float(np.radians(np.mean(setup.dip_angles_deg(acc_p, mag_p, P))))
     else:
         dip_mode, dip_value = "fixed", math.radians(float(dip))
-    prior = np.array([dip_value, math.radians(float(dip_prior[1])) if dip_prior is not None else 1.0])
+    if dip_prior is not None and not float(dip_prior[1]) > 0:
+        raise InputError(f"the dip prior's sd must be positive, got {dip_prior[1]}")
+    prior = np.array([dip_value, 1.0 / math.radians(float(dip_prior[1])) if dip_prior is not None else 0.0])
     template = cm.Compass(pa, pm, dip=dip_value, field=F, gravity=gravity, acc_axes=A, mag_mount=P)
 
     def data_with(run_idx, kinds):
@@ -267,7 +272,7 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
         return c, np.asarray(runs)
 
     def layout_with(n_runs, body, fit_offset):
-        return cp.Layout(fit_body=body, dip=dip_mode, fit_offset=fit_offset, nonlinear=nonlinear, n_runs=n_runs)
+        return cp.Layout(fit_body=body, fit_offset=fit_offset, nonlinear=nonlinear, n_runs=n_runs)
 
     fit_offset = bool(has_az.any())
     no_runs = np.full(m, -1)
@@ -307,18 +312,19 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
 
     # Step B: the rest (body, runs, offset) with the SEMs still held: the two-step answer.
     rest = dip_blocks | {"body", "offset", "runs"}
+    every = {b for b, _ in lay.blocks()} - ({"dip"} if dip_mode == "fixed" else set())
     c, runs = solve(lay, c, runs0, run_idx, rest)
     if strategy == "joint":
-        c, runs = solve(lay, c, runs, run_idx, {b for b, _ in lay.blocks()})
+        c, runs = solve(lay, c, runs, run_idx, every)
     data = data_with(run_idx, cp.KINDS_ALL)
     th = cp.pack(c, jnp.asarray(runs), lay)
-    free = jnp.ones(lay.size, bool)
+    free = cp.free_mask(lay, every)
     args = (c, lay, data, _whitening(th, c, lay, data), free, th)
     th = np.asarray(th)
     cov = np.asarray(_covariance(jnp.asarray(th), args))
     from .compass_report import assess
 
-    return assess(c, lay, th, cov, args, run_idx, runs, ok_all, method, strategy, steps, noise, field_source,
+    return assess(c, lay, dip_mode, th, cov, args, run_idx, runs, ok_all, method, strategy, steps, noise, field_source,
                   mounting, {"acc": va, "mag": vm}, warn)
 
 

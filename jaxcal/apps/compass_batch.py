@@ -109,12 +109,11 @@ def _unit(acc, mag, noise, data0, layout, strategy, solver, max_steps, gravity, 
     data = data0._replace(acc=acc, mag=mag, noise=noise)
     ok = jnp.all(jnp.isfinite(va)) & jnp.all(jnp.isfinite(vm))
     c = cm.Compass(pa, pm, field=field, gravity=gravity, acc_axes=A, mag_mount=P)
-    if layout.dip != "fixed":
-        c = dataclasses.replace(c, dip=jnp.mean(cm.dip_angles(c, acc, mag)))
-    else:
-        c = dataclasses.replace(c, dip=dip0)
+    fixed = dip0 is not None
+    c = dataclasses.replace(c, dip=dip0 if fixed else jnp.mean(cm.dip_angles(c, acc, mag)))
     n = layout.n_runs
-    dip_blocks = {"mag_rotation"} | ({"dip"} if layout.dip != "fixed" else set())
+    dip_blocks = {"mag_rotation"} | (set() if fixed else {"dip"})
+    every = {b for b, _ in layout.blocks()} - ({"dip"} if fixed else set())
     c, _, ok1 = _stage(solver, max_steps, c, jnp.zeros((n, 2)), layout, data, dip_blocks, cp.KINDS_DIP)
     pitch, _, head = cm.attitude(c, acc, mag)
     p, h = jnp.radians(pitch), jnp.radians(head)
@@ -127,16 +126,17 @@ def _unit(acc, mag, noise, data0, layout, strategy, solver, max_steps, gravity, 
                           cp.KINDS_ALL)
     ok = ok & ok1 & ok2
     if strategy == "joint":
-        c, runs, ok3 = _stage(solver, max_steps, c, runs, layout, data, {b for b, _ in layout.blocks()}, cp.KINDS_ALL)
+        c, runs, ok3 = _stage(solver, max_steps, c, runs, layout, data, every, cp.KINDS_ALL)
         ok = ok & ok3
     data = data._replace(kinds=jnp.asarray(cp.KINDS_ALL))
     th = cp.pack(c, runs, layout)
     W = cp.whitening(th, c, layout, data)
-    args = (c, layout, data, W, jnp.ones(layout.size, bool), th)
+    free = cp.free_mask(layout, every)
+    args = (c, layout, data, W, free, th)
     cov = cp.covariance(th, args)
     r = cp.residuals(th, args)
     _, use = cp.row_residuals(th, c, layout, data)
-    chi2 = jnp.sum(r * r) / (jnp.sum(use) + (layout.dip == "prior") - layout.size)
+    chi2 = jnp.sum(r * r) / (jnp.sum(use) - jnp.sum(free))
     lay0 = dataclasses.replace(layout, n_runs=0)
     k = lay0.size
     ga, gm = cm.readings(c, compass_report.grid_rotations())
@@ -175,7 +175,7 @@ def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field: float, run=No
     body = (n_runs > 0 or has_az.any()) if body is None else bool(body)
     if body and n_runs == 0 and not has_az.any():
         raise InputError("the body alignment needs pointer runs or known azimuths")
-    layout = cp.Layout(fit_body=body, dip="free" if dip == "free" else "fixed", fit_offset=bool(has_az.any()),
+    layout = cp.Layout(fit_body=body, fit_offset=bool(has_az.any()),
                        nonlinear=nonlinear, n_runs=n_runs)
     A = parse_axes(acc_axes)
     P = np.eye(3) if mag_axes is None else A.T @ parse_axes(mag_axes)
@@ -183,10 +183,10 @@ def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field: float, run=No
                       np.broadcast_to(np.asarray(noise_sd["mag"], float), (U,))], -1)
     data0 = cp.Data(jnp.zeros((m, 3)), jnp.zeros((m, 3)), jnp.asarray(run_idx, jnp.int32),
                     jnp.asarray(np.where(has_az, np.radians(np.nan_to_num(az)), 0.0)), jnp.asarray(has_az),
-                    jnp.zeros(2), jnp.asarray(math.radians(azimuth_sd_deg)), jnp.asarray([0.0, 1.0]),
+                    jnp.zeros(2), jnp.asarray(math.radians(azimuth_sd_deg)), jnp.asarray([0.0, 0.0]),
                     jnp.asarray(cp.KINDS_ALL))
     solver = app.default_solver() if solver is None else solver
-    dip0 = 0.0 if dip == "free" else math.radians(float(dip))
+    dip0 = None if dip == "free" else math.radians(float(dip))
     th, cov, ok, chi2, grid, va, vm, c = _batch(jnp.asarray(acc), jnp.asarray(mag), jnp.asarray(noise), data0, layout,
                                                 strategy, solver, max_steps, gravity, field, dip0, jnp.asarray(A),
                                                 jnp.asarray(P))

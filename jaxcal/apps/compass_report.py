@@ -26,10 +26,11 @@ def grid_rotations():
     return cm.euler_rotation(att[:, 0], att[:, 1], att[:, 2])
 
 
-def assess(c, lay, th, cov, args, run_idx, runs, converged, method, strategy, steps, noise, field_source,
+def assess(c, lay, dip_mode, th, cov, args, run_idx, runs, converged, method, strategy, steps, noise, field_source,
            mounting, per_sensor, warn):
     names = lay.names()
     sd_u = np.sqrt(np.diag(cov))
+    free = np.asarray(args[4])
     if not np.all(np.isfinite(sd_u)):
         bad = [n for n, s in zip(names, sd_u) if not np.isfinite(s)]
         raise InputError(f"the data do not determine {', '.join(bad[:6])}: add positions (the fit is singular)")
@@ -44,8 +45,8 @@ def assess(c, lay, th, cov, args, run_idx, runs, converged, method, strategy, st
     r, use = (np.asarray(x) for x in app._row_residuals(jnp.asarray(th), template, lay, data))
     Wn = np.asarray(W)
     rw = np.einsum("mij,mj->mi", Wn, r)
-    n_res = int(use.sum()) + (1 if lay.dip == "prior" else 0)
-    chi2_dof = float(np.sum(rw**2) / max(n_res - lay.size, 1))
+    n_res = int(use.sum()) + (1 if dip_mode == "prior" else 0)
+    chi2_dof = float(np.sum(rw**2) / max(n_res - int(free.sum()), 1))
     z_dip = r[:, 2] * Wn[:, 2, 2]
     disturbed = [int(i) for i in np.flatnonzero(np.abs(z_dip) > app.DIP_OUTLIER_SD)]
     rms = lambda x: float(np.sqrt(np.mean(x**2))) if x.size else None
@@ -73,7 +74,7 @@ def assess(c, lay, th, cov, args, run_idx, runs, converged, method, strategy, st
     grid = np.asarray(app._heading_sd(th0, c, lay0, cov0, ga, gm))
     rows = np.asarray(app._heading_sd(th0, c, lay0, cov0, data.acc, data.mag))
     return app.CompassFit(
-        compass=c, layout=lay, theta=np.asarray(th), cov=np.asarray(cov), names=names, run=np.asarray(run_idx),
+        compass=c, layout=lay, dip_mode=dip_mode, theta=np.asarray(th), cov=np.asarray(cov), names=names, run=np.asarray(run_idx),
         run_directions_deg=np.degrees(np.asarray(runs)), converged=bool(converged), method=method, strategy=strategy,
         steps=int(steps), n_positions=int(data.acc.shape[0]), noise_sd=noise, field_source=field_source,
         mounting=mounting, heading_sd_grid=grid, heading_sd_rows=rows, chi2_dof=chi2_dof, residual_rms=residual_rms,
@@ -125,7 +126,7 @@ def to_json(fit, *, acc_units="mg", mag_units="mG", **extra) -> dict:
                      "form": "y + c * y**3 / reference**2, per axis, after the SEM"}
     diagnostics = {"chi2_dof": fit.chi2_dof, "residual_rms": fit.residual_rms, "noise_sd": fit.noise_sd,
                    "field_source": fit.field_source, "mounting": fit.mounting, "n_runs": fit.layout.n_runs,
-                   "run_directions_deg": fit.run_directions_deg.tolist(), "dip_mode": fit.layout.dip,
+                   "run_directions_deg": fit.run_directions_deg.tolist(), "dip_mode": fit.dip_mode,
                    "disturbed_positions": fit.disturbed_positions, "warnings": fit.warnings, "strategy": fit.strategy,
                    "steps": fit.steps, "sd": sd}
     return compass_record(

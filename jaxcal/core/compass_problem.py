@@ -33,6 +33,7 @@ import jax.numpy as jnp
 from . import compass as cm
 from . import model
 
+#: The dip modes of `jaxcal.apps.compass.fit_compass` (held, free, or free with a prior).
 DIP_MODES = ("free", "fixed", "prior")
 N_ROW = 6
 SEM_NAMES = ("alpha_yx", "alpha_zx", "alpha_zy", "sf_x", "sf_y", "sf_z", "b_x", "b_y", "b_z")
@@ -47,14 +48,9 @@ class Layout:
     fit_sems: bool = True
     fit_rotation: bool = True
     fit_body: bool = False
-    dip: str = "free"
     fit_offset: bool = False
     nonlinear: bool = False
     n_runs: int = 0
-
-    def __post_init__(self):
-        if self.dip not in DIP_MODES:
-            raise ValueError(f"unknown dip mode {self.dip!r}; choose one of {', '.join(DIP_MODES)}")
 
     def blocks(self):
         out = []
@@ -64,8 +60,9 @@ class Layout:
             out.append(("mag_rotation", 3))
         if self.fit_body:
             out.append(("body", 2))
-        if self.dip != "fixed":
-            out.append(("dip", 1))
+        # The dip is always in θ: a fixed dip is held (`free`), a prior is a weighted
+        # residual, so the three dip modes share one compiled solve.
+        out.append(("dip", 1))
         if self.fit_offset:
             out.append(("offset", 1))
         if self.nonlinear:
@@ -138,7 +135,7 @@ def unpack(theta, template: cm.Compass, layout: Layout):
 class Data(NamedTuple):
     """One unit's positions. `run` (m,) int, −1 outside a run; `azimuth` (m,) radians,
     used where `has_azimuth`; `noise` (2,) per-axis sd of one position's acc and mag
-    reading; `azimuth_sd` radians; `dip_prior` (value, sd) radians (used in prior mode)."""
+    reading; `azimuth_sd` radians; `dip_prior` (value rad, 1 / sd rad; 0: no prior)."""
 
     acc: jax.Array
     mag: jax.Array
@@ -196,7 +193,7 @@ def whitening(theta, template, layout: Layout, data: Data):
 
 
 def residuals(theta, args):
-    """The weighted residuals, flat: (m·6,) plus the dip prior's one in prior mode.
+    """The weighted residuals, flat: (m·6,) and the dip prior's (0 without a prior).
     `args` = (template, layout, data, W, free, anchor): an optimistix residual function.
     Where `free` (p,) is False the parameter is held at `anchor` (its Jacobian column is
     zero), so the stages of a fit share one compiled solve."""
@@ -204,25 +201,27 @@ def residuals(theta, args):
     theta = jnp.where(free, theta, anchor)
     r, _ = row_residuals(theta, template, layout, data)
     w = jnp.einsum("mij,mj->mi", W, r).ravel()
-    if layout.dip == "prior":
-        c, _ = unpack(theta, template, layout)
-        w = jnp.concatenate([w, ((c.dip - data.dip_prior[0]) / data.dip_prior[1])[None]])
-    return w
+    c, _ = unpack(theta, template, layout)
+    return jnp.concatenate([w, ((c.dip - data.dip_prior[0]) * data.dip_prior[1])[None]])
 
 
 def information(theta, args):
-    """JᵀJ of the weighted residuals: the Fisher information of θ (p, p)."""
+    """JᵀJ of the weighted residuals: the Fisher information of the free parameters of θ
+    (p, p; zero rows and columns for the held ones)."""
     J = jax.jacfwd(residuals)(theta, args)
     return J.T @ J
 
 
 def covariance(theta, args):
     """The Gauss–Newton (CRB) covariance of θ, by a scaled inverse (the information mixes
-    radians with normalised biases)."""
+    radians with normalised biases); zero for the parameters `args` holds."""
+    free = args[4]
     F = information(theta, args)
+    F = F + jnp.diag(jnp.where(free, 0.0, 1.0))
     d = jnp.sqrt(jnp.diagonal(F))
     d = jnp.where(d > 0, d, 1.0)
-    return jnp.linalg.inv(F / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+    cov = jnp.linalg.inv(F / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+    return cov * (free[:, None] & free[None, :])
 
 
 def heading_sd(theta, template, layout: Layout, cov, acc_raw, mag_raw):

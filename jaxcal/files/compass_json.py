@@ -147,7 +147,7 @@ def compass_from_record(rec, path="compass JSON"):
         return c, None, None, None
     names = list(cov["names"])
     lay = cp.Layout(fit_sems="acc.alpha_yx" in names, fit_rotation="mag_to_acc.rx" in names,
-                    fit_body="body.ry" in names, dip="free" if "dip" in names else "fixed",
+                    fit_body="body.ry" in names,
                     fit_offset="heading_offset" in names, nonlinear="acc.c_x" in names)
     if lay.names() != names:
         raise InputError(f"{path}: covariance names do not match a compass layout")
