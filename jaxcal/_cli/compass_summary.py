@@ -44,5 +44,8 @@ def print_summary(fit, path):
     print(f"  noise sd: acc {fit.noise_sd['acc']:.3g}, mag {fit.noise_sd['mag']:.3g}")
     print(f"  predicted heading sd (calibration): rms {fit.heading_sd_rms:.3g} deg, max {fit.heading_sd_max:.3g} deg, "
           f"95% bound {1.96 * fit.heading_sd_max:.3g} deg (headings every 22.5 deg, pitch/roll -20/0/20 deg)")
+    if not lay.fit_body:
+        print("  note: no body alignment fitted (no pointer runs or azimuths): headings are of the accelerometer's "
+              "x axis, and the sd leaves out how the body sits on it")
     if fit.disturbed_positions:
         print(f"  disturbed positions: {', '.join(str(i) for i in fit.disturbed_positions)}")

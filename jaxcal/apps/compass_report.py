@@ -132,7 +132,8 @@ def to_json(fit, *, acc_units="mg", mag_units="mG", **extra) -> dict:
     return compass_record(
         acc=acc, mag=mag, mag_to_acc=mag_to_acc, body=body, dip_deg=math.degrees(float(c.dip)), field=float(c.field),
         nonlinear=nonlinear, heading_sd_deg={"rms": fit.heading_sd_rms, "max": fit.heading_sd_max,
-                                             "p95_max": 1.96 * fit.heading_sd_max},
+                                             "p95_max": 1.96 * fit.heading_sd_max,
+                                             "frame": "body" if fit.layout.fit_body else "accelerometer"},
         converged=fit.converged, method=fit.method, n_positions=fit.n_positions, diagnostics=diagnostics,
         covariance={"names": fit.names[:k], "matrix": np.asarray(fit.cov[:k, :k]).tolist(),
                     "units": "normalised: angles and rotations in rad, biases / reference"},
