@@ -156,6 +156,20 @@ def test_runs_found_automatically_equal_the_given_ones(fit, session):
     np.testing.assert_array_equal(compass_setup.detect_runs(p, r, h), session.run)
 
 
+def test_runs_found_automatically_that_do_not_hold_the_forward_axis_are_dropped(session):
+    # The paper's protocol turns a fixture about each axis with that axis held east: the
+    # first twelve positions look like a pointer run, but placement errors of 2° move the
+    # axis by far more than the noise. They must not be taken for one.
+    C = np.concatenate([simulator.paper_rotations(12, np.random.default_rng(5)),
+                        simulator.rotation(session.yaw_deg[36:], session.pitch_deg[36:], session.roll_deg[36:])])
+    s = simulate(rotations=C)
+    with pytest.warns(RuntimeWarning, match="found automatically were dropped"):
+        f = fit_compass(s.acc, s.mag, gravity=1000.0, field=s.field.magnitude, run="auto", noise_sd=NOISE)
+    np.testing.assert_array_equal(f.run, session.run)
+    z = z_scores(f, truth_of(s), true_runs(session, 2))
+    assert max(abs(v) for v in z.values()) < 4
+
+
 def test_run_labels_of_a_column():
     np.testing.assert_array_equal(compass_setup.run_labels(["", "a", "a", "-1", "b", "nan", "a"]), [-1, 0, 0, -1, 1, -1, 0])
     np.testing.assert_array_equal(compass_setup.run_labels([3.0, 3.0, -1.0, 7.0]), [0, 0, -1, 1])

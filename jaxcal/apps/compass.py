@@ -39,6 +39,8 @@ STRATEGIES = ("joint", "two-step")
 BODY_SD_LIMIT_DEG = 1.0
 #: Whitened residual chi²/dof above this is flagged (disturbed positions, unmodelled error).
 CHI2_LIMIT = 3.0
+#: A run found automatically whose pointing residuals exceed this many of their sd (rms) is dropped.
+RUN_MISFIT_LIMIT = 3.0
 #: A position whose dip residual exceeds this many of its sd is flagged as disturbed.
 DIP_OUTLIER_SD = 5.0
 #: The attitudes of the headline heading error: every 22.5° of heading at pitch and roll
@@ -283,6 +285,7 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
     else:
         run_idx = no_runs
     n_runs = int(run_idx.max()) + 1
+    body_arg = body
     body = (n_runs > 0 or fit_offset or (isinstance(run, str) and run == "auto")) if body is None else bool(body)
     # Step A: the rotation between the triads (and the dip) from norms and dip alone, SEMs held.
     lay = layout_with(n_runs, body, fit_offset)
@@ -290,25 +293,51 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
     c, _ = solve(lay, template, np.zeros((n_runs, 2)), no_runs, dip_blocks, cp.KINDS_DIP)
 
     pitch, roll, head = (np.asarray(x) for x in _attitude(c, jnp.asarray(acc), jnp.asarray(mag)))
-    if isinstance(run, str) and run == "auto":
+    auto = isinstance(run, str) and run == "auto"
+    if auto:
         run_idx = setup.detect_runs(pitch, roll, head)
         n_runs = int(run_idx.max()) + 1
         body = (n_runs > 0 or fit_offset) if body else False
         lay = layout_with(n_runs, body, fit_offset)
-    if body and n_runs == 0 and not fit_offset:
-        raise InputError("the body alignment needs pointer runs (a run column, or --run-column auto that finds "
-                         "some) or known azimuths (an azimuth_deg column); none are in the data")
-    for k in range(n_runs):
-        rows = np.flatnonzero(run_idx == k)
-        if body and (rows.size < setup.MIN_RUN_ROWS or setup._roll_span(roll[rows]) < setup.MIN_RUN_ROLL_SPAN_DEG):
-            raise InputError(f"pointer run {k} has {rows.size} row(s) spanning {setup._roll_span(roll[rows]):.0f} deg of "
-                             f"roll: a run needs at least {setup.MIN_RUN_ROWS} rows rolled through "
-                             f"{setup.MIN_RUN_ROLL_SPAN_DEG:.0f} deg about the forward axis")
-    runs0 = np.array([[np.radians(np.mean(pitch[run_idx == k])), setup.circular_mean(np.radians(head[run_idx == k]))]
-                      for k in range(n_runs)]).reshape(n_runs, 2)
-    if fit_offset:
-        c = dataclasses.replace(c, heading_offset=jnp.asarray(
-            setup.circular_mean(az[has_az] - np.radians(head[has_az]))))
+    c_a, notes = c, []
+
+    def start_rest(run_idx, n_runs, body):
+        if body and n_runs == 0 and not fit_offset:
+            raise InputError("the body alignment needs pointer runs (a run column, or --run-column auto that finds "
+                             "some) or known azimuths (an azimuth_deg column); none are in the data")
+        for k in range(n_runs):
+            rows = np.flatnonzero(run_idx == k)
+            if body and (rows.size < setup.MIN_RUN_ROWS or setup._roll_span(roll[rows]) < setup.MIN_RUN_ROLL_SPAN_DEG):
+                raise InputError(f"pointer run {k} has {rows.size} row(s) spanning {setup._roll_span(roll[rows]):.0f} deg of "
+                                 f"roll: a run needs at least {setup.MIN_RUN_ROWS} rows rolled through "
+                                 f"{setup.MIN_RUN_ROLL_SPAN_DEG:.0f} deg about the forward axis")
+        runs0 = np.array([[np.radians(np.mean(pitch[run_idx == k])), setup.circular_mean(np.radians(head[run_idx == k]))]
+                          for k in range(n_runs)]).reshape(n_runs, 2)
+        c = c_a
+        if fit_offset:
+            c = dataclasses.replace(c, heading_offset=jnp.asarray(
+                setup.circular_mean(az[has_az] - np.radians(head[has_az]))))
+        return c, runs0
+
+    c, runs0 = start_rest(run_idx, n_runs, body)
+    if auto and n_runs:
+        # Runs found automatically must hold the forward axis to the noise: consecutive
+        # positions of a fixture turned about one axis (the paper's protocol, with its
+        # placement errors) look like a run and are not one.
+        data = data_with(run_idx, cp.KINDS_ALL)
+        W = np.asarray(_whitening(cp.pack(c, jnp.asarray(runs0), lay), c, lay, data))
+        misfit = setup.run_misfit(pitch, roll, head, run_idx, 1.0 / W[:, 3, 3], 1.0 / W[:, 4, 4])
+        bad = [k for k, x in enumerate(misfit) if x > RUN_MISFIT_LIMIT]
+        if bad:
+            notes.append(f"{len(bad)} of {n_runs} run(s) found automatically were dropped: their forward direction "
+                         f"varies up to {max(misfit[k] for k in bad):.3g} times its noise (rows turned about one axis, "
+                         "not a pointer held fixed); give a run column to say which rows are runs")
+            keep = [k for k in range(n_runs) if k not in bad]
+            run_idx = np.array([keep.index(k) if k in keep else -1 for k in run_idx])
+            n_runs = len(keep)
+            body = (n_runs > 0 or fit_offset) if body_arg is None else body
+            lay = layout_with(n_runs, body, fit_offset)
+            c, runs0 = start_rest(run_idx, n_runs, body)
 
     # Step B: the rest (body, runs, offset) with the SEMs still held: the two-step answer.
     rest = dip_blocks | {"body", "offset", "runs"}
@@ -325,7 +354,8 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
     from .compass_report import assess
 
     return assess(c, lay, dip_mode, th, cov, args, run_idx, runs, ok_all, method, strategy, steps, noise, field_source,
-                  mounting, {"acc": va, "mag": vm}, warn)
+                  mounting, {"acc": va, "mag": vm}, warn, notes)
+
 
 
 def compass_attitude(rec, acc_raw, mag_raw, *, declination_deg: float = 0.0, path="compass JSON"):

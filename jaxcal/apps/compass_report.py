@@ -27,7 +27,7 @@ def grid_rotations():
 
 
 def assess(c, lay, dip_mode, th, cov, args, run_idx, runs, converged, method, strategy, steps, noise, field_source,
-           mounting, per_sensor, warn):
+           mounting, per_sensor, warn, notes=()):
     names = lay.names()
     sd_u = np.sqrt(np.diag(cov))
     free = np.asarray(args[4])
@@ -54,7 +54,7 @@ def assess(c, lay, dip_mode, th, cov, args, run_idx, runs, converged, method, st
     residual_rms = {"acc_norm": rms(r[:, 0]), "mag_norm": rms(r[:, 1]), "dip_deg": rms(np.degrees(r[:, 2])),
                     "pointing_deg": rms(np.degrees(np.hypot(r[in_run, 3], r[in_run, 4]))),
                     "azimuth_deg": rms(np.degrees(r[has_az, 5]))}
-    notes = []
+    notes = list(notes)
     if not converged:
         notes.append("the compass fit did not converge (step limit or a singular system); the numbers are not a calibration")
     if disturbed:

@@ -161,6 +161,32 @@ def detect_runs(pitch_deg, roll_deg, heading_deg, *, threshold_deg: float = RUN_
     return labels
 
 
+def run_misfit(pitch_deg, roll_deg, heading_deg, labels, sd_pitch, sd_heading) -> list[float]:
+    """Per run, how far its forward direction strays from a pointer held fixed, in units of
+    the noise (≈ 1 for a true run): the rms of the pitch and heading·cos(pitch) residuals
+    (radians, over the per-row sds) after fitting each with a constant plus a sinusoid of
+    the roll — the cone a misaligned body axis traces as the body rolls. Runs of fewer
+    than 4 rows cannot be checked (0)."""
+    p, r, h = np.radians(pitch_deg), np.radians(roll_deg), np.radians(heading_deg)
+    out = []
+    for k in range(int(np.max(labels)) + 1):
+        i = np.flatnonzero(labels == k)
+        if i.size < 4:
+            out.append(0.0)
+            continue
+        X = np.column_stack([np.ones(i.size), np.cos(r[i]), np.sin(r[i])])
+        h0 = circular_mean(h[i])
+        y = np.column_stack([p[i] / sd_pitch[i],
+                             np.angle(np.exp(1j * (h[i] - h0))) * math.cos(float(np.mean(p[i]))) / sd_heading[i]])
+        chi2 = 0.0
+        for col, sd in ((0, sd_pitch[i]), (1, sd_heading[i])):
+            Xw = X / sd[:, None]
+            coef, *_ = np.linalg.lstsq(Xw, y[:, col], rcond=None)
+            chi2 += float(np.sum((y[:, col] - Xw @ coef) ** 2))
+        out.append(math.sqrt(chi2 / max(2 * i.size - 6, 1)))
+    return out
+
+
 def _roll_span(roll_deg):
     """The span (degrees) of the smallest arc that holds all the roll angles."""
     r = np.sort(np.mod(roll_deg, 360.0))
