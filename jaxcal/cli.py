@@ -19,7 +19,7 @@ import sys
 from .errors import InputError
 
 COMMANDS = ("simulate", "calibrate", "compare", "heading", "posterior", "batch",
-            "record", "capture", "segment", "demo", "export", "apply", "store")
+            "record", "capture", "segment", "demo", "export", "apply", "store", "compass")
 
 
 class _Parser(argparse.ArgumentParser):
