@@ -65,13 +65,16 @@ def test_apply_refuses_a_posterior(run_cli, write_text, tmp_path):
     assert code == 2 and "posterior" in err
 
 
-def test_a_compass_is_a_marked_todo_for_now(run_cli, write_text, tmp_path, cal):
+def test_a_compass_on_a_file_without_both_sensors_is_refused(run_cli, write_text, tmp_path, cal):
+    """(The compass itself is applied in tests/test_compass.py, on a fitted compass.)"""
     rec = json.loads(cal.read_text())
     acc = {**rec, "sensor": "acc", "units": "mg", "reference": 1000.0}
     comp = {"format": "jaxcal.compass", "version": 1, "acc": acc, "mag": rec,
             "mag_to_acc": {"rotation_deg": [0, 0, 0], "matrix": np.eye(3).tolist()},
-            "body": {"rotation_deg": [0, 0, 0], "matrix": np.eye(3).tolist()}}
+            "body": {"rotation_deg": [0, 0, 0], "matrix": np.eye(3).tolist()},
+            "dip_deg": 60.0, "field": 481.25, "nonlinear": None, "heading_sd_deg": {"rms": None, "max": None},
+            "converged": True, "method": "lm", "n_positions": 36, "diagnostics": {}}
     p = write_text("c.json", json.dumps(comp))
-    src = write_text("p.csv", "acc_x,acc_y,acc_z,mag_x,mag_y,mag_z\n1,2,3,4,5,6\n")
+    src = write_text("p.csv", "mag_x,mag_y,mag_z\n4,5,6\n")
     code, out, err = run_cli("apply", p, src, "--out", tmp_path / "o.csv")
-    assert code == 2 and "issue 15" in err
+    assert code == 2 and "needs columns acc_x, acc_y, acc_z" in err

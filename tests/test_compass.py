@@ -333,6 +333,21 @@ def test_cli_compass_then_heading_equals_the_python_api(session, fit, write_colu
     np.testing.assert_array_equal(got[:, 1:], np.column_stack([p, r, h, sd]))
     # ... and the fit behind it is the fit with the runs given.
     np.testing.assert_allclose(wrap180(h - fit.attitude(session.acc, session.mag, 3.0)[2]), 0, atol=1e-6)
+    # `jaxcal apply` with the compass: both vectors in the body frame, and the attitude of
+    # every row (no declination: that is the heading command's option).
+    code, _, err = run_cli("apply", out, path, "--out", tmp_path / "applied.csv")
+    assert code == 0, err
+    from jaxcal.core import compass as cm
+    from jaxcal.files import io
+
+    t = io.read_table(tmp_path / "applied.csv")
+    c = compass_from_record(rec, str(out))[0]
+    a_b, m_b = cm.body_vectors(c, jnp.asarray(session.acc), jnp.asarray(session.mag))
+    np.testing.assert_allclose(t.numeric(["acc_x", "acc_y", "acc_z"]), np.asarray(a_b), rtol=1e-12)
+    np.testing.assert_allclose(t.numeric(["mag_x", "mag_y", "mag_z"]), np.asarray(m_b), rtol=1e-12)
+    p0, r0, h0, sd0 = compass_attitude(rec, session.acc, session.mag)
+    np.testing.assert_allclose(t.numeric(["pitch_deg", "roll_deg", "heading_deg", "heading_sd_deg"]),
+                               np.column_stack([p0, r0, h0, sd0]), rtol=1e-12)
 
 
 def test_cli_heading_compass_refuses_other_calibrations(fit, write_columns, run_cli, session, tmp_path):
