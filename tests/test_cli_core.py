@@ -465,3 +465,32 @@ def test_a_reader_that_leaves_early_ends_the_command_quietly(write_columns, tmp_
     proc.stdout.close()
     _, err = proc.communicate(timeout=HANG_GUARD_S)
     assert proc.returncode == 0 and "Broken pipe" not in err and "Error" not in err, err
+
+
+def test_a_calibration_that_names_no_sensor_needs_force_for_heading(run_cli, sweep, write_columns, tmp_path):
+    """A JSON from an x,y,z file (`sensor` null) taken as --acc-cal once gave a heading of
+    357.7 deg instead of 0.27: it is refused unless --force says it is that sensor's."""
+    path, acc_cal, mag_cal, sim = sweep()
+    rec = json.loads(open(acc_cal).read())
+    rec["sensor"], rec["units"] = None, None
+    anon = tmp_path / "anon.json"
+    anon.write_text(json.dumps(rec))
+    code, out, err = run_cli("heading", path, "--acc-cal", anon, "--mag-cal", mag_cal)
+    assert code == 2 and "names no sensor" in err and "--force" in err
+    code, out, err = run_cli("heading", path, "--acc-cal", anon, "--mag-cal", mag_cal, "--force")
+    assert code == 0, err
+
+
+def test_swapped_acc_and_mag_columns_are_warned(run_cli, write_columns):
+    """acc_z and mag_z swapped once calibrated silently (RMSE 35 mg): the angle between
+    gravity and the field of a paired file then varies far beyond noise, and both
+    calibrate and heading say so; the sound file gives no such warning."""
+    sim = simulator.simulate(preset="adis16405-table1", sensor="both", protocol="paper", seed=1)
+    cols = {f"{s}_{a}": getattr(sim, s)[:, i] for s in ("acc", "mag") for i, a in enumerate("xyz")}
+    good = write_columns("good.csv", cols)
+    code, _, err = run_cli("calibrate", good, "--sensor", "acc", "--reference", 1000)
+    assert code == 0 and "angle between gravity and the field" not in err, err
+    cols["acc_z"], cols["mag_z"] = cols["mag_z"], cols["acc_z"]
+    bad = write_columns("swapped.csv", cols)
+    code, _, err = run_cli("calibrate", bad, "--sensor", "acc", "--reference", 1000)
+    assert "angle between gravity and the field varies by" in err and "swapped" in err, err

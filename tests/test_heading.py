@@ -295,3 +295,29 @@ def test_attitude_argument_errors():
         heading.attitude(np.zeros((4, 3)), np.zeros((5, 3)))
     with pytest.raises(ValueError, match="one shape"):
         heading.attitude(np.zeros((4, 2)), np.zeros((4, 2)))
+
+
+def test_attitude_is_traceable_and_its_gradient_is_the_finite_difference():
+    """`jaxcal.attitude` under jit and grad (issue 19): JAX arrays out, no host warning,
+    the same numbers as on concrete input, and d heading / d mag by finite differences."""
+    import jax
+    import jax.numpy as jnp
+
+    sim = simulator.simulate(preset="adis16405-table1", sensor="both", protocol="heading-sweep", seed=2)
+    acc, mag = sim.acc[:5], sim.mag[:5]
+    p0, r0, h0 = heading.attitude(acc, mag, axes="-Y+X+Z", declination_deg=3.0)
+    traced = jax.jit(lambda a, m: heading.attitude(a, m, axes="-Y+X+Z", declination_deg=3.0))(acc, mag)
+    for got, want in zip(traced, (p0, r0, h0)):
+        assert isinstance(got, jax.Array)
+        np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-12)
+    g = jax.grad(lambda m: heading.attitude(acc[:1], m, axes="-Y+X+Z")[2][0])(jnp.asarray(mag[:1]))
+    for k in range(3):
+        d = np.zeros((1, 3))
+        d[0, k] = 1e-4
+        fd = (heading.attitude(acc[:1], mag[:1] + d, axes="-Y+X+Z")[2][0]
+              - heading.attitude(acc[:1], mag[:1] - d, axes="-Y+X+Z")[2][0]) / 2e-4
+        assert float(g[0, k]) == pytest.approx(fd, rel=1e-6, abs=1e-9)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # traced NaN rows: no host-side warning
+        out = jax.jit(lambda a, m: heading.attitude(a, m)[2])(np.zeros((1, 3)), mag[:1])
+    assert np.isnan(np.asarray(out)).all()

@@ -45,6 +45,33 @@ def engine_from_args(args):
     return engine
 
 
+def paired_check(args, pos, res):
+    """On a paired file (acc_* and mag_* columns), the warning of `checks.paired_warning`:
+    this sensor calibrated by `res`, the other by its closed-form ellipsoid fit (enough for
+    the angle between them). None when the file is not paired or the angle is steady."""
+    import numpy as np
+
+    from ..apps.checks import paired_warning
+    from ..core import engines, model
+    from ..errors import InputError
+    from ..files.io import read_positions
+
+    if pos.sensor is None:
+        return None
+    other = "mag" if pos.sensor == "acc" else "acc"
+    try:
+        o = read_positions(args.file, other, drop_invalid=args.drop_invalid)
+    except InputError:
+        return None  # not paired (or the other sensor's rows are not usable): nothing to compare
+    if o.xyz.shape != pos.xyz.shape:
+        return None
+    fit = engines.solve("ellipsoid", o.xyz, float(np.median(np.linalg.norm(o.xyz, axis=1))))
+    mine = np.asarray(model.apply(res.params, pos.xyz))
+    theirs = np.asarray(model.apply(model.from_vector(fit.vector), o.xyz))
+    acc, mag = (mine, theirs) if pos.sensor == "acc" else (theirs, mine)
+    return paired_warning(acc, mag)
+
+
 def parse_reference(args, units):
     """The reference magnitude from --reference: a plain number in the data's units, or
     `igrf`, the IGRF |F| at --lat/--lon/--alt-km/--date converted to the data's units."""
@@ -90,13 +117,17 @@ def run(args):
     ref = parse_reference(args, pos.units)
     if args.max_steps < 1:
         raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
+    engine = engine_from_args(args)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = calibrate(pos.xyz, ref, method=engine_from_args(args), noise_sd=args.noise_sd)
+        res = calibrate(pos.xyz, ref, method=engine, noise_sd=args.noise_sd)
     for w in caught:
         print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
+    note = paired_check(args, pos, res)
+    if note:
+        print(f"jaxcal calibrate: warning: {note}", file=sys.stderr)
     u = pos.units or "units"
-    label = engine_from_args(args).label
+    label = engine.label
     state = "converged" if res.converged else "NOT CONVERGED"
     print(f"{pos.path}: {res.n_positions} positions, sensor {pos.sensor or '-'}, reference {ref:g} {u}")
     print(f"method {label}: {state} ({res.reason}), {res.iterations} iterations"

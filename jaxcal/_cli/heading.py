@@ -18,6 +18,8 @@ def add_arguments(p):
     g.add_argument("--convention", choices=("ned", "paper"), default="ned",
                    help="ned: vector form (default); paper: eqs. 2-3 and corrected eq. 4 (sensor x left, y forward, z down)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
+    p.add_argument("--force", action="store_true",
+                   help="accept a calibration JSON that names no sensor (from an x,y,z file) as --acc-cal/--mag-cal")
     p.add_argument("--out", metavar="OUT.csv", help="output file (default: standard output)")
     p.add_argument("--acc-posterior", metavar="A.npz", help="accelerometer posterior samples (jaxcal posterior --samples): adds heading_sd_deg, heading_q025_deg, heading_q975_deg")
     p.add_argument("--mag-posterior", metavar="M.npz", help="magnetometer posterior samples (with --acc-posterior)")
@@ -43,8 +45,9 @@ def declination(args):
     return args.declination or 0.0
 
 
-def load_sensor_cal(path, sensor):
-    """Parameters of a calibration JSON, checked to be for `sensor`."""
+def load_sensor_cal(path, sensor, *, force: bool = False):
+    """Parameters of a calibration JSON, checked to be for `sensor` (one that names no sensor,
+    made from an x,y,z file, only with `force`)."""
     from ..core import model
     from ..errors import InputError
     from ..files.io import SENSOR_UNITS, load_calibration
@@ -52,6 +55,10 @@ def load_sensor_cal(path, sensor):
     rec = load_calibration(path)
     if rec["sensor"] not in (None, sensor):
         raise InputError(f"{path}: is a calibration of sensor {rec['sensor']!r}, but it was given for {sensor}")
+    if rec["sensor"] is None and not force:
+        raise InputError(f"{path}: names no sensor (it was made from an x,y,z file), so it cannot be checked to be the "
+                         f"{sensor} calibration; calibrate the {sensor}_* columns with --sensor {sensor}, or pass "
+                         f"--force if it is")
     if rec["units"] not in (None, SENSOR_UNITS[sensor]):
         raise InputError(f"{path}: is in {rec['units']}, but {sensor}_* columns are in {SENSOR_UNITS[sensor]}")
     return model.from_dict(rec["params"])
@@ -82,9 +89,15 @@ def run(args):
     if dropped:
         print(f"jaxcal heading: {dropped} invalid row(s) left out (NaN rows, or out of their position means)", file=sys.stderr)
     if args.acc_cal:
-        acc = np.asarray(model.apply(load_sensor_cal(args.acc_cal, "acc"), acc))
+        acc = np.asarray(model.apply(load_sensor_cal(args.acc_cal, "acc", force=args.force), acc))
     if args.mag_cal:
-        mag = np.asarray(model.apply(load_sensor_cal(args.mag_cal, "mag"), mag))
+        mag = np.asarray(model.apply(load_sensor_cal(args.mag_cal, "mag", force=args.force), mag))
+    if args.acc_cal and args.mag_cal:
+        from ..apps.checks import paired_warning
+
+        note = paired_warning(acc, mag)
+        if note:
+            print(f"jaxcal heading: warning: {note}", file=sys.stderr)
     conv = args.convention if args.axes is None else "ned"
     decl = declination(args)
     with warnings.catch_warnings(record=True) as caught:

@@ -98,3 +98,35 @@ def coverage_report(counts) -> tuple[bool, str]:
     ok = bool((counts >= MIN_PER_QUADRANT).all())
     txt = "; ".join(f"{a}: {'/'.join(str(int(c)) for c in row)}" for a, row in zip("xyz", counts))
     return ok, txt
+
+
+#: The field–gravity angle of a paired file is the same at every static position (the local
+#: inclination). Calibrated, its sd over the positions of a sound session is a fraction of a
+#: degree (0.1–0.6° on the simulated paper sessions); far beyond this it is not noise but a
+#: swapped or mislabelled column, the wrong calibration, or positions taken next to iron.
+DIP_SPREAD_LIMIT_DEG = 3.0
+
+
+def dip_spread_deg(acc, mag) -> float:
+    """The sd (degrees) over rows of the angle between gravity (−acc) and the field, of
+    calibrated readings (NaN with fewer than 5 finite rows)."""
+    acc = np.asarray(acc, dtype=float)
+    mag = np.asarray(mag, dtype=float)
+    ok = np.all(np.isfinite(acc), axis=1) & np.all(np.isfinite(mag), axis=1)
+    acc, mag = acc[ok], mag[ok]
+    if len(mag) < 5:
+        return float("nan")
+    down = -acc / np.linalg.norm(acc, axis=1, keepdims=True)
+    s = np.sum(down * mag, axis=1) / np.linalg.norm(mag, axis=1)
+    return float(np.std(np.degrees(np.arcsin(np.clip(s, -1.0, 1.0))), ddof=1))
+
+
+def paired_warning(acc, mag) -> str | None:
+    """A warning when the field–gravity angle of calibrated paired readings varies far
+    beyond noise (None when it does not)."""
+    sd = dip_spread_deg(acc, mag)
+    if not sd > DIP_SPREAD_LIMIT_DEG:
+        return None
+    return (f"the angle between gravity and the field varies by {sd:.1f} deg (sd) over the positions, where it "
+            f"should be constant (the local inclination; well under {DIP_SPREAD_LIMIT_DEG:g} deg for sound data): "
+            "a swapped or mislabelled acc_*/mag_* column, the wrong calibration, or positions next to iron?")

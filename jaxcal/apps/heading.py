@@ -30,6 +30,7 @@ import re
 import warnings
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..core import model  # noqa: F401  (switches on float64)
@@ -83,9 +84,9 @@ _attitude_vector = jax.jit(attitude_vector)
 _attitude_paper = jax.jit(attitude_paper)
 
 
-def attitude(acc, mag, *, axes: str | None = None, convention: str = "ned", declination_deg: float = 0.0):
-    """Pitch, roll and heading (degrees, numpy arrays) of sensor readings `acc` (specific
-    force) and `mag`, each (..., 3) in the sensor frame.
+def attitude(acc, mag, *, axes: str | None = None, convention: str = "ned", declination_deg=0.0):
+    """Pitch, roll and heading (degrees) of sensor readings `acc` (specific force) and `mag`,
+    each (..., 3) in the sensor frame.
 
     **Arguments:**
     - `axes`: sensor-to-body mapping such as `-Y+X+Z` (default `+X+Y+Z`); not with `paper`.
@@ -93,17 +94,22 @@ def attitude(acc, mag, *, axes: str | None = None, convention: str = "ned", decl
       sensor frame x left, y forward, z down).
     - `declination_deg`: magnetic declination, positive east.
 
-    Rows where an angle is undefined come back NaN with a `RuntimeWarning` naming them.
+    On concrete input the results are numpy arrays, and rows where an angle is undefined
+    come back NaN with a `RuntimeWarning` naming them. Under `jax.jit`, `jax.grad` or
+    `jax.vmap` (traced input) the results are JAX arrays, NaN where undefined, with no warning
+    (a traced value cannot be inspected on the host).
     """
-    acc = np.asarray(acc, dtype=float)
-    mag = np.asarray(mag, dtype=float)
+    acc = jnp.asarray(acc, dtype=float)
+    mag = jnp.asarray(mag, dtype=float)
     if acc.shape[-1:] != (3,) or mag.shape != acc.shape:
         raise ValueError(f"acc and mag must both be (..., 3) arrays of one shape, got {acc.shape} and {mag.shape}")
-    A = resolve_axes(axes, convention)
+    A = jnp.asarray(resolve_axes(axes, convention))
     if convention == "paper":
         out = _attitude_paper(acc, mag, declination_deg)
     else:
         out = _attitude_vector(acc @ A.T, mag @ A.T, declination_deg)
+    if any(isinstance(x, jax.core.Tracer) for x in out):
+        return out
     pitch, roll, psi = (np.asarray(x) for x in out)
     bad = np.isnan(psi) | np.isnan(roll) | np.isnan(pitch)
     if bad.any():
