@@ -53,6 +53,9 @@ _API = {
     "Posterior": "jaxcal.apps.posterior",
     "Prior": "jaxcal.apps.posterior",
     "attitude": "jaxcal.apps.heading",
+    "fit_compass": "jaxcal.apps.compass",
+    "fit_compass_batch": "jaxcal.apps.compass_batch",
+    "Compass": "jaxcal.core.compass",
     "parse_axes": "jaxcal.apps.heading",
     "use_cpu_cores": "jaxcal._config",
     # files
