@@ -420,3 +420,47 @@ def test_load_calibration_params_must_be_finite(tmp_path):
     path.write_text(json.dumps(rec))  # Python's json writes NaN; a hand-edited file may too
     with pytest.raises(InputError, match="params b_x must be finite numbers"):
         io.load_calibration(path)
+
+
+# --- natural mistakes (issue 19) --------------------------------------------------------------
+
+def _sphere(n=24, r=1000.0, seed=0):
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    return r * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+@pytest.mark.parametrize("sep", [";", "\t"])
+def test_a_semicolon_or_tab_separated_file_is_read(write_text, sep):
+    y = _sphere()
+    text = sep.join(["acc_x", "acc_y", "acc_z"]) + "\n" + "\n".join(sep.join(repr(float(v)) for v in r) for r in y) + "\n"
+    pos = io.read_positions(write_text("semi.csv", text))
+    np.testing.assert_array_equal(pos.xyz, y)
+
+
+def test_a_decimal_comma_is_named(write_text):
+    with pytest.raises(InputError, match=r"line 2, column 'acc_x': '1,5' has a decimal comma; write numbers with a "
+                                         r"decimal point \(1\.5\)"):
+        io.read_positions(write_text("dc.csv", "acc_x;acc_y;acc_z\n1,5;2;3\n"))
+
+
+def test_drop_invalid_skips_empty_cells_and_without_it_the_cell_is_named(write_text):
+    y = _sphere(12)
+    rows = [",".join(repr(float(v)) for v in r) for r in y]
+    rows[3] = f"{float(y[3, 0])!r},,{float(y[3, 2])!r}"
+    path = write_text("gaps.csv", "x,y,z\n" + "\n".join(rows) + "\n")
+    with pytest.raises(InputError, match=r"line 5, column 'y': '' is not a number \(the cell is empty: fill it, or pass --drop-invalid"):
+        io.read_positions(path)
+    pos = io.read_positions(path, drop_invalid=True)
+    assert pos.dropped == 1 and len(pos.xyz) == 11
+    np.testing.assert_array_equal(pos.xyz, np.delete(y, 3, axis=0))
+
+
+def test_a_raw_recording_is_refused_with_the_segment_command(write_columns, run_cli):
+    y = _sphere(30)
+    path = write_columns("rec.csv", {"t": np.arange(30) / 819.2, "seq": np.arange(30), "acc_x": y[:, 0],
+                                     "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    with pytest.raises(InputError, match=r"a raw recording \(30 samples with t and seq columns\).*jaxcal segment"):
+        io.read_positions(path)
+    assert len(io.read_positions(path, all_rows=True).xyz) == 30
+    code, _, err = run_cli("calibrate", path, "--reference", 1000)
+    assert code == 2 and "jaxcal segment" in err and "--all-rows" in err

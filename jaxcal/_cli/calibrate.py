@@ -18,7 +18,9 @@ def add_arguments(p):
     p.add_argument("--noise-sd", type=float, default=None, metavar="SD",
                    help="per-axis noise sd of one position's reading, for the Cramer-Rao bound (default: from the residuals)")
     p.add_argument("--max-steps", type=int, default=256, help="step limit of the iterative solvers (default 256)")
-    p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
+    p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN, infinite or empty values")
+    p.add_argument("--all-rows", action="store_true",
+                   help="take every row of a raw recording (t, seq columns) as a position, instead of refusing it")
     p.add_argument("--json", metavar="OUT.json", help="write the calibration JSON")
     from ..apps.igrf import UNIT_CHOICES, add_place_arguments
 
@@ -60,7 +62,7 @@ def paired_check(args, pos, res):
         return None
     other = "mag" if pos.sensor == "acc" else "acc"
     try:
-        o = read_positions(args.file, other, drop_invalid=args.drop_invalid)
+        o = read_positions(args.file, other, drop_invalid=args.drop_invalid, all_rows=args.all_rows)
     except InputError:
         return None  # not paired (or the other sensor's rows are not usable): nothing to compare
     if o.xyz.shape != pos.xyz.shape:
@@ -111,7 +113,7 @@ def run(args):
     from ..errors import InputError
     from ..files.io import read_positions, save_json
 
-    pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid)
+    pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid, all_rows=args.all_rows)
     if pos.dropped:
         print(f"jaxcal calibrate: skipped {pos.dropped} invalid row(s)", file=sys.stderr)
     ref = parse_reference(args, pos.units)

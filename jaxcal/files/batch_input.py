@@ -76,7 +76,7 @@ def _table_units(table, sensor, drop_invalid, default_name):
     from .io import group_mean, sensor_columns
 
     cols, sensor, units = sensor_columns(table, sensor)
-    values = table.numeric(cols)
+    values = table.numeric(cols, empty_as_nan=drop_invalid)
     names = table.text("unit") if table.has("unit") else np.full(len(values), default_name, dtype=object)
     uniq, first, u_idx = np.unique(names, return_index=True, return_inverse=True)
     order = np.argsort(first)
@@ -86,7 +86,7 @@ def _table_units(table, sensor, drop_invalid, default_name):
     keep = np.all(np.isfinite(values), axis=1) if drop_invalid else np.ones(len(values), bool)
     u_idx, values = u_idx[keep], values[keep]
     if table.has("position"):
-        pos = table.numeric(["position"])[keep, 0]
+        pos = table.numeric(["position"], empty_as_nan=drop_invalid)[keep, 0]
         p_vals, p_idx = np.unique(pos, return_inverse=True)
         keys, values, _ = group_mean(u_idx * len(p_vals) + p_idx.reshape(-1), values)
         u_idx = keys // len(p_vals)

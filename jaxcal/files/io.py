@@ -15,6 +15,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 
 import numpy as np
 
@@ -46,12 +47,15 @@ class Table:
         i = self.header.index(name)
         return np.array([r[i] for r in self.rows], dtype=object)
 
-    def numeric(self, names) -> np.ndarray:
-        """Columns `names` as an (n, k) float array; names the first non-numeric cell."""
+    def numeric(self, names, *, empty_as_nan: bool = False) -> np.ndarray:
+        """Columns `names` as an (n, k) float array; names the first non-numeric cell. With
+        `empty_as_nan`, an empty cell is NaN (an invalid row that `--drop-invalid` skips)."""
         out = np.empty((len(self.rows), len(names)))
         for j, name in enumerate(names):
             i = self.header.index(name)
             cells = [r[i] for r in self.rows]
+            if empty_as_nan:
+                cells = [c if c else "nan" for c in cells]
             try:
                 out[:, j] = np.array(cells, dtype=float)
             except ValueError:
@@ -59,14 +63,36 @@ class Table:
                     try:
                         float(c)
                     except ValueError:
-                        raise InputError(
-                            f"{self.path}: line {self.line[k]}, column {name!r}: {c!r} is not a number"
-                        ) from None
+                        raise InputError(f"{self.path}: line {self.line[k]}, column {name!r}: {_not_a_number(c)}") from None
         return out
 
 
+def _not_a_number(cell: str) -> str:
+    if not cell:
+        return "'' is not a number (the cell is empty: fill it, or pass --drop-invalid to skip rows with empty cells)"
+    if re.fullmatch(r"[+-]?\d+,\d+", cell):
+        return f"{cell!r} has a decimal comma; write numbers with a decimal point ({cell.replace(',', '.')})"
+    return f"{cell!r} is not a number"
+
+
+#: Field separators read besides the comma, when the header holds one of them and no comma
+#: (spreadsheets in many locales save CSV with semicolons; tab-separated exports).
+_OTHER_DELIMITERS = {";": "semicolon", "\t": "tab"}
+
+
+def _delimiter(first_line: str) -> str:
+    if "," in first_line:
+        return ","
+    for d in _OTHER_DELIMITERS:
+        if d in first_line:
+            return d
+    return ","
+
+
 def read_table(path) -> Table:
-    """Read a CSV file with a header row; checks that every row has as many cells as the header."""
+    """Read a CSV file with a header row; checks that every row has as many cells as the header.
+    Fields are separated by commas, or by semicolons or tabs when the header has one of those
+    and no comma; numbers take a decimal point; blank lines are skipped."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
@@ -74,7 +100,9 @@ def read_table(path) -> Table:
         # utf-8-sig: spreadsheets save "CSV UTF-8" with a byte order mark, which would
         # otherwise stick to the first column name.
         with open(path, newline="", encoding="utf-8-sig") as f:
-            reader = csv.reader(f)
+            delimiter = _delimiter(f.readline())
+            f.seek(0)
+            reader = csv.reader(f, delimiter=delimiter)
             header = next(reader, None)
             rows, lines = [], []
             for row in reader:
@@ -163,13 +191,26 @@ class Positions:
     path: str
 
 
+#: The columns that mark a raw recording of `jaxcal record` (every row a sample).
+RECORDING_COLUMNS = ("t", "seq")
+
+
 def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = False,
-                   min_positions: int = MIN_POSITIONS) -> Positions:
-    """Read one sensor's static positions (rows with one `position` value are averaged)."""
+                   min_positions: int = MIN_POSITIONS, all_rows: bool = False) -> Positions:
+    """Read one sensor's static positions (rows with one `position` value are averaged).
+
+    A raw recording (`t`, `seq` columns and no `position`: every row a sample, taken while
+    the unit moved as well as while it was still) is refused with the `jaxcal segment`
+    command that finds its positions, unless `all_rows` (`--all-rows`) takes every row as a
+    position. With `drop_invalid`, rows with NaN, infinite or empty cells are skipped."""
     table = read_table(path)
     cols, sensor, units = sensor_columns(table, sensor)
-    values = table.numeric(cols)
-    keys = table.numeric(["position"])[:, 0] if table.has("position") else None
+    if table.has(*RECORDING_COLUMNS) and not table.has("position") and not all_rows:
+        raise InputError(f"{table.path}: a raw recording ({len(table.rows)} samples with t and seq columns), not "
+                         f"static positions: find them first with `jaxcal segment {table.path} --out positions.csv` "
+                         "and calibrate positions.csv (or pass --all-rows to take every sample as a position)")
+    values = table.numeric(cols, empty_as_nan=drop_invalid)
+    keys = table.numeric(["position"], empty_as_nan=drop_invalid)[:, 0] if table.has("position") else None
     # A NaN/inf position id is an invalid row too (else those rows silently form one position).
     checked = values if keys is None else np.column_stack([values, keys])
     ok, dropped = valid_rows(table, checked, drop_invalid)
@@ -198,8 +239,8 @@ def read_pairs(path, *, drop_invalid: bool = False):
     missing = [c for c in need if c not in table.header]
     if missing:
         raise InputError(f"{table.path}: heading needs columns {', '.join(missing)} (header: {','.join(table.header)})")
-    values = table.numeric(need)
-    keys = table.numeric(["position"])[:, 0] if table.has("position") else None
+    values = table.numeric(need, empty_as_nan=drop_invalid)
+    keys = table.numeric(["position"], empty_as_nan=drop_invalid)[:, 0] if table.has("position") else None
     checked = values if keys is None else np.column_stack([values, keys])
     ok, invalid = valid_rows(table, checked, drop_invalid)
     ids = None
