@@ -7,7 +7,15 @@ parameter, the Laplace sd beside them, acceptance fraction, autocorrelation time
 samples); --samples writes the samples (NPZ, JSON units, angles in degrees; read by
 jaxcal heading --acc-posterior/--mag-posterior); --plot draws a corner plot (matplotlib).
 --noise-sd fixes the per-axis noise sd of one position (a mean of K samples: the per-sample
-sd / sqrt(K)); by default it is estimated with the parameters."""
+sd / sqrt(K)); by default it is estimated with the parameters.
+
+Both methods work at the converged mode of the posterior's density, searched from the
+least-squares fit and the geometric fits; where there is none (a cap of directions, a fit
+that ran away) the command refuses with exit code 2 and names the cause. The goodness of
+fit at the mode is checked and any finding printed on stderr as "flag:" and written to the
+JSON's flags: a chi2 misfit with --noise-sd, an outlying position (its index), a noise
+estimate far from the data sheet's (for a mean of K samples: K from a file with several
+rows per position, or --samples-per-position K)."""
 
 
 def add_arguments(p):
@@ -22,6 +30,11 @@ def add_arguments(p):
                    help="fix the per-axis noise sd of one position (default: estimated)")
     p.add_argument("--method", choices=("mcmc", "laplace"), default="mcmc",
                    help="mcmc: emcee (default); laplace: the Laplace approximation only")
+    p.add_argument("--samples-per-position", type=int, default=None, metavar="K",
+                   help="each row is a mean of K samples: compare the noise estimate with the data sheet's / sqrt(K) "
+                        "(default: the rows per position of the file, when it has several)")
+    p.add_argument("--prior", choices=("flat", "datasheet"), default="flat",
+                   help="flat bounds (default) or the ADIS16405 data-sheet tolerances (data in mg / mG)")
     p.add_argument("--json", required=True, metavar="OUT.json", help="write the posterior JSON")
     p.add_argument("--samples", metavar="OUT.npz", help="write the samples (NPZ, JSON units)")
     p.add_argument("--plot", metavar="corner.png", help="write a corner plot (needs matplotlib)")
@@ -31,6 +44,8 @@ def run(args):
     import importlib.util
     import sys
     import warnings
+
+    import numpy as np
 
     from ..errors import InputError
     from ..files.io import read_positions, save_json
@@ -42,12 +57,21 @@ def run(args):
         raise InputError("--plot needs matplotlib: pip install 'jaxcal[plot]' (or leave out --plot)")
     pos = read_positions(args.file, args.sensor)
     ref = parse_reference(args, pos.units)
+    k = args.samples_per_position
+    if k is not None and k < 1:
+        raise InputError(f"--samples-per-position must be a positive integer, got {k}")
+    file_k = int(np.median(pos.samples_per_position)) if np.max(pos.samples_per_position) > 1 else None
+    if k is not None and file_k is not None and k != file_k:
+        raise InputError(f"{pos.path} averages {file_k} rows per position; --samples-per-position {k} contradicts it")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         post = posterior(pos.xyz, ref, method=args.method, noise_sd=args.noise_sd, walkers=args.walkers,
-                         steps=args.steps, seed=args.seed, sensor=pos.sensor, units=pos.units)
+                         steps=args.steps, seed=args.seed, sensor=pos.sensor, units=pos.units,
+                         samples_per_position=k if k is not None else file_k, prior=args.prior)
+    flags = set(post.summary["flags"])
     for w in caught:
-        print(f"jaxcal posterior: warning: {w.message}", file=sys.stderr)
+        kind = "flag" if str(w.message) in flags else "warning"
+        print(f"jaxcal posterior: {kind}: {w.message}", file=sys.stderr)
     s = post.summary
     u = pos.units or "units"
     print(f"{pos.path}: {len(pos.xyz)} positions, sensor {pos.sensor}, reference {ref:g} {u}, method {args.method}")

@@ -16,6 +16,7 @@ from ...core.model import JSON_SCALE, PARAM_KEYS
 from ...errors import InputError
 from .density import log_posterior_batch
 from .laplace import Laplace, _laplace_draws, _noise_marginal, laplace_checked
+from .mode import STARTS
 from .prior import Prior
 from .samples import SAMPLE_KEYS, SAMPLES_FORMAT, SAMPLES_VERSION
 
@@ -87,13 +88,44 @@ def _clean(x):
 
 
 def _record(*, sensor, units, reference, method, params, noise, laplace_sd, acceptance, tau, n_eff,
-            walkers, steps, seed):
+            walkers, steps, seed, checks=None):
+    # The contract's keys first, in their order; issue 18's `mode`, `goodness_of_fit` and
+    # `flags` after them (added, none renamed).
     return _clean({
         "format": POSTERIOR_FORMAT, "version": POSTERIOR_VERSION, "sensor": sensor, "units": units,
         "reference": float(reference), "method": method, "params": params, "noise_sd": noise,
         "laplace_sd": laplace_sd, "acceptance_fraction": acceptance, "autocorr_time": tau,
-        "n_effective": n_eff, "walkers": walkers, "steps": steps, "seed": seed,
+        "n_effective": n_eff, "walkers": walkers, "steps": steps, "seed": seed, **(checks or {}),
     })
+
+
+def _checks_record(lap: Laplace, cal, samples_per_position) -> dict:
+    """The `mode`, `goodness_of_fit` and `flags` keys of the posterior JSON."""
+    from .mode import STARTS
+
+    f = lap.fit
+    val = lambda a: float(np.asarray(a))
+    p_each = np.asarray(f.outlier_p_each)
+    from .flags import OUTLIER_ALPHA
+
+    outliers = [int(i) for i in np.flatnonzero(p_each < OUTLIER_ALPHA)]
+    t = np.asarray(f.studentized)
+    ds = lap.noise_datasheet
+    ratio = None if (ds is None or lap.noise_fixed) else float(lap.noise_sd) / ds
+    return {
+        "mode": {"converged": bool(lap.ok), "start": STARTS[int(lap.start)], "iterations": int(lap.iterations),
+                 "newton_step_sd": val(lap.newton_sd), "least_squares_converged": bool(cal.converged),
+                 "least_squares_reason": cal.reason},
+        "goodness_of_fit": {
+            "noise": "given" if lap.noise_fixed else "estimated", "dof": int(lap.dof),
+            "chi2": val(f.chi2), "chi2_p_high": val(f.chi2_p_high), "chi2_p_low": val(f.chi2_p_low),
+            "studentized_max": float(np.max(np.abs(t))) if np.all(np.isfinite(t)) else None,
+            "outlier_index": int(f.outlier) if np.isfinite(val(f.outlier_p)) else None,
+            "outlier_p": val(f.outlier_p), "outliers": outliers,
+            "noise_datasheet": ds, "samples_per_position": samples_per_position, "noise_ratio": ratio,
+        },
+        "flags": list(lap.flags),
+    }
 
 
 def _laplace_summary(lap: Laplace):
@@ -177,8 +209,20 @@ def run_sampler(y, reference, centre, lap: Laplace, *, noise_sd=None, prior: Pri
     p0 = x0[None, :] + width[None, :] * rng.standard_normal((walkers, ndim))
     lp0 = log_prob(p0)
     if not np.all(np.isfinite(lp0)):
-        raise ValueError(f"{int(np.sum(~np.isfinite(lp0)))} starting walker(s) have zero posterior density "
-                         "(outside the prior bounds?); widen the prior or reduce init_scale")
+        from .flags import outside_prior
+
+        bad = ~np.isfinite(lp0)
+        lo, hi = np.asarray(prior.lower), np.asarray(prior.upper)
+        where = outside_prior(x0[:9], lo, hi)
+        if where:  # the centre itself: the start is the problem, not the ball
+            raise InputError(f"the sampler's start has {'; '.join(where)}: the walkers cannot start there. "
+                             "Start from a converged mode inside the prior (jaxcal.apps.posterior.posterior does)")
+        keys = sorted({k for w in p0[bad] for k in (PARAM_KEYS[i] for i in range(9)
+                                                     if not lo[i] <= w[i] <= hi[i])}, key=PARAM_KEYS.index)
+        raise ValueError(f"{int(bad.sum())} starting walker(s) have zero posterior density"
+                         + (f" ({', '.join(keys)} outside the prior bounds)" if keys else "")
+                         + "; the start is within init_scale x the Laplace sd of a bound: reduce init_scale "
+                         "or widen the prior")
     # Time the two shapes emcee uses (compiling them first), to decide on a progress bar.
     half = p0[: walkers // 2]
     log_prob(half)
@@ -211,7 +255,8 @@ def run_sampler(y, reference, centre, lap: Laplace, *, noise_sd=None, prior: Pri
 def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | None = None, walkers: int = 32,
               steps: int = 5000, seed: int = 0, prior: Prior | str | None = None, sensor: str | None = None,
               units: str | None = None, init_scale: float = 0.1, moves="de", progress: bool | None = None,
-              backend=None, laplace_draws: int = 4000, fit="lm", warn: bool = True) -> Posterior:
+              backend=None, laplace_draws: int = 4000, fit="lm", samples_per_position: int | None = None,
+              warn: bool = True) -> Posterior:
     """The posterior of the nine SEM parameters (and the noise sd) of one unit.
 
     **Arguments:**
@@ -231,11 +276,22 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
     - `laplace_draws`: samples drawn from the approximation for `method="laplace"`.
     - `fit`: the engine of the least-squares fit the approximation and the walkers start
       from (a name or an engine object; default LM).
-    - `warn`: issue the `RuntimeWarning`s (short chain, MCMC vs Laplace, calibration notes).
+    - `samples_per_position`: K, when each position is a mean of K samples: the noise
+      estimate is then compared with the data sheet's per-sample noise / √K (needs
+      `sensor`, data in mg / mG); without it only an estimate above the single-sample
+      figure is flagged.
+    - `warn`: issue the `RuntimeWarning`s (short chain, MCMC vs Laplace, calibration notes,
+      the goodness-of-fit flags).
+
+    Both methods work at the converged mode of the posterior's density (`mode` module),
+    searched from the least-squares fit and the geometric fits. Where there is none the
+    unit is refused (`InputError`, whose message names the cause). The goodness-of-fit
+    checks at the mode (χ² with the noise given, outliers, the noise against the data
+    sheet) go into the summary's `flags` and, with `warn`, are issued as `RuntimeWarning`s.
 
     **Returns:** a `Posterior` (`samples`, `summary`, `laplace`, `calibration`, `chain`).
-    Bad data raise `InputError` (NaN rows, non-positive reference, too few positions),
-    bad settings `ValueError`.
+    Bad data raise `InputError` (NaN rows, non-positive reference, too few positions, no
+    converged mode), bad settings `ValueError`.
     """
     from .. import checks
     from ...core import engines
@@ -268,15 +324,26 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
     elif not isinstance(prior, Prior):
         raise ValueError(f"prior must be a Prior, 'flat' or 'datasheet', got {prior!r}")
 
-    cal = fit_checked(y, reference, fit_engine, noise_sd=noise_sd, warn=warn)
-    centre = model.to_vector(cal.params)
-    lap = laplace_checked(y, reference, centre, noise_sd=noise_sd, prior=prior)
+    if samples_per_position is not None and not (isinstance(samples_per_position, (int, np.integer))
+                                                 and samples_per_position >= 1):
+        raise ValueError(f"samples_per_position must be a positive integer, got {samples_per_position!r}")
+    cal = fit_checked(y, reference, fit_engine, noise_sd=noise_sd, warn=False)
+    # Data-sheet figures are in mg / mG: compare only data in those units (or unlabelled).
+    ds_sensor = sensor if units in (None, "mg", "mG") else None
+    lap = laplace_checked(y, reference, model.to_vector(cal.params), noise_sd=noise_sd, prior=prior,
+                          sensor=ds_sensor, samples_per_position=samples_per_position, fit_converged=cal.converged)
     if not bool(lap.ok):
-        msg = "the Hessian of the log-posterior at the optimum is not negative definite: the parameters are not determined"
-        if method == "laplace":
-            raise InputError(msg)
-        if warn:
-            warnings.warn(msg, RuntimeWarning, stacklevel=2)
+        raise InputError(lap.reason)
+    if warn:
+        for note in cal.diagnostics["warnings"]:
+            if not cal.converged and note.endswith(cal.reason):
+                note = (f"the least-squares fit ({fit_engine.label}) did not converge ({cal.reason}); the "
+                        f"posterior's mode was found from the {STARTS[int(lap.start)]} start")
+            warnings.warn(note, RuntimeWarning, stacklevel=2)
+        for flag in lap.flags:
+            warnings.warn(flag, RuntimeWarning, stacklevel=2)
+    centre = np.asarray(lap.mode)
+    extra = _checks_record(lap, cal, samples_per_position)
     lap_sd_json = _to_json_units(lap.sd)
     laplace_sd = dict(zip(PARAM_KEYS, (float(x) for x in lap_sd_json)))
 
@@ -286,7 +353,7 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
         samples = np.column_stack([_to_json_units(samples), samples[:, 9]])
         summary = _record(sensor=sensor, units=units, reference=reference, method=method, params=params,
                           noise=noise, laplace_sd=laplace_sd, acceptance=None, tau=None, n_eff=None,
-                          walkers=None, steps=None, seed=None)
+                          walkers=None, steps=None, seed=None, checks=extra)
         return Posterior(samples, summary, lap, cal)
 
     sampler, chain, tau, burn, thin = run_sampler(
@@ -315,6 +382,6 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
                           "not close to Gaussian, or the chain is too short", RuntimeWarning, stacklevel=2)
     summary = _record(
         sensor=sensor, units=units, reference=reference, method=method, params=params, noise=noise,
-        laplace_sd=laplace_sd, acceptance=acc, tau=dict(zip(PARAM_KEYS, (float(t) for t in tau[:9]))),
-        n_eff=n_eff, walkers=int(walkers), steps=int(steps), seed=int(seed))
+        laplace_sd=laplace_sd, acceptance=acc, tau=dict(zip(SAMPLE_KEYS, (float(t) for t in tau))),
+        n_eff=n_eff, walkers=int(walkers), steps=int(steps), seed=int(seed), checks=extra)
     return Posterior(samples, summary, lap, cal, chain=chain, burn_in=burn, thin=thin)
