@@ -35,13 +35,13 @@ import warnings
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from jaxcal.apps.posterior import laplace_batch, posterior  # noqa: E402
-from jaxcal.core import model  # noqa: E402
-from jaxcal.core.model import PARAM_KEYS  # noqa: E402
-from jaxcal.errors import InputError  # noqa: E402
-from jaxcal.sim.simulator import DATASHEET, _random_rotations, rotation, simulate  # noqa: E402
+from jaxcal.apps.posterior import laplace_batch, posterior
+from jaxcal.core import model
+from jaxcal.core.model import PARAM_KEYS
+from jaxcal.errors import InputError
+from jaxcal.sim.simulator import DATASHEET, _random_rotations, rotation, simulate
 
 K = 100
 REF = {"acc": 1000.0, "mag": 481.25}

@@ -47,10 +47,10 @@ def run(args):
 
     import numpy as np
 
+    from ..apps.posterior import corner_plot, posterior
+    from ..core.model import PARAM_KEYS
     from ..errors import InputError
     from ..files.io import read_positions, save_json
-    from ..core.model import PARAM_KEYS
-    from ..apps.posterior import corner_plot, posterior
     from .calibrate import parse_reference
 
     if args.plot and importlib.util.find_spec("matplotlib") is None:

@@ -49,8 +49,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ...core import model
 from ...core import diagnostics as dg
+from ...core import model
 from ...core import problem as pb
 from .prior import Prior
 

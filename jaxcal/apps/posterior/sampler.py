@@ -274,8 +274,8 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
     - `progress`: a tqdm progress bar; default: only for runs estimated > 3 s.
     - `backend`: a path: store the chain in an HDF5 file (`jaxcal[hdf5]`).
     - `laplace_draws`: samples drawn from the approximation for `method="laplace"`.
-    - `fit`: the engine of the least-squares fit the approximation and the walkers start
-      from (a name or an engine object; default LM).
+    - `fit`: the engine of the least-squares fit, one of the two starts of the search for
+      the posterior's mode (a name or an engine object; default LM).
     - `samples_per_position`: K, when each position is a mean of K samples: the noise
       estimate is then compared with the data sheet's per-sample noise / √K (needs
       `sensor`, data in mg / mG); without it only an estimate above the single-sample
@@ -293,8 +293,8 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
     Bad data raise `InputError` (NaN rows, non-positive reference, too few positions, no
     converged mode), bad settings `ValueError`.
     """
-    from .. import checks
     from ...core import engines
+    from .. import checks
     from ..calibration import fit_checked
 
     if method not in METHODS:
