@@ -459,7 +459,7 @@ def test_coverage_of_95_percent_intervals():
     36 acc positions, each the mean of 100 samples): the 95 % intervals contain the true
     parameter 93–97 % of the time, pooled over the nine parameters. Laplace for 600 unit fits
     (noise estimated; and noise fixed at the true position sd, per-sample sd / √100), emcee
-    for 16 of the units."""
+    for 16 of the units (4000 steps: the chain must be 50 τ of every sampled quantity)."""
     hits, laps, data = {}, {}, {}
     # Laplace, noise estimated (Student t): 200 mag + 200 acc units
     for sensor, ref, seeds in (("mag", 481.25, range(1000, 1200)), ("acc", 1000.0, range(2000, 2200))):
@@ -489,7 +489,8 @@ def test_coverage_of_95_percent_intervals():
         seeds, y, truth, ref = data[sensor]
         lap = laps[sensor]
         for i in range(8):
-            post = posterior(y[i], ref, walkers=32, steps=2500, seed=int(seeds[i]), warn=False, progress=False)
+            # 4000 steps: τ of the noise sd (≈ 55–65 steps, counted since issue 18) needs 50 τ
+            post = posterior(y[i], ref, walkers=32, steps=4000, seed=int(seeds[i]), warn=False, progress=False)
             s = post.summary
             lo = np.array([s["params"][k]["q025"] for k in PARAM_KEYS]) * to_model
             hi = np.array([s["params"][k]["q975"] for k in PARAM_KEYS]) * to_model
