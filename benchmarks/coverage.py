@@ -20,8 +20,8 @@ noise is compared with the data sheet's) and per unit what jaxcal said: **refuse
 **silent**. Printed: the pooled coverage of the 95 % intervals of the nine parameters over
 the silent units (the ones a user would take at their word) and over all answered units,
 and whether the case meets issue 18's goal: silent coverage in 93–97 %, or refused/flagged
-on ≥ 99 % of the units. `--mcmc-units N` adds emcee (32 walkers × 3000 steps) on the first
-N answered units of each case, through `posterior` (refusals and flags the same).
+on ≥ 99 % of the units. `--mcmc-units N` adds emcee (32 walkers × 4000 steps, 50 τ of the
+noise sd) on the first N answered units of each case, through `posterior` (refusals and flags the same).
 """
 
 from __future__ import annotations
@@ -127,7 +127,7 @@ def run_mcmc(y, truth, sensor, noise, ok, n, seed0):
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                post = posterior(y[i], REF[sensor], noise_sd=noise, walkers=32, steps=3000, seed=seed0 + int(i),
+                post = posterior(y[i], REF[sensor], noise_sd=noise, walkers=32, steps=4000, seed=seed0 + int(i),
                                  sensor=sensor, samples_per_position=K, progress=False)
         except InputError:
             refused += 1
@@ -166,7 +166,7 @@ def main(argv=None):
               flush=True)
         if "mcmc" in row:
             mc = row["mcmc"]
-            print(f"{'  emcee 32 x 3000':<37} {mc['units']:>5} {mc['refused']:>7} {mc['flagged']:>7} "
+            print(f"{'  emcee 32 x 4000':<37} {mc['units']:>5} {mc['refused']:>7} {mc['flagged']:>7} "
                   f"{mc['silent']:>6} {pct(mc['cov']):>10}", flush=True)
     missed = [r["case"] for r in rows if not r["meets"]]
     print(f"goal (silent coverage 93-97 %, or refused/flagged on >= 99 % of units): "
