@@ -15,18 +15,27 @@ import numpy as np
 import pytest
 
 import jaxcal
+from jaxcal.apps.posterior import (
+    SAMPLE_KEYS,
+    Prior,
+    heading_uncertainty,
+    laplace,
+    laplace_batch,
+    load_samples,
+    log_posterior,
+    log_posterior_batch,
+    posterior,
+)
 from jaxcal.core import diagnostics as dg
 from jaxcal.core import model
-from jaxcal.errors import InputError
 from jaxcal.core.model import PARAM_KEYS
-from jaxcal.apps.posterior import (
-    SAMPLE_KEYS, Prior, heading_uncertainty, laplace, laplace_batch, load_samples, log_posterior,
-    log_posterior_batch, posterior,
-)
+from jaxcal.errors import InputError
 from jaxcal.sim.simulator import simulate
 
 CONTRACT_KEYS = ["format", "version", "sensor", "units", "reference", "method", "params", "noise_sd",
                  "laplace_sd", "acceptance_fraction", "autocorr_time", "n_effective", "walkers", "steps", "seed"]
+#: Issue 18's keys, after the contract's (added; none renamed).
+CHECK_KEYS = ["mode", "goodness_of_fit", "flags"]
 SAMPLER_FIELDS = ["acceptance_fraction", "autocorr_time", "n_effective", "walkers", "steps", "seed"]
 STAT_KEYS = {"mean", "sd", "q025", "q500", "q975"}
 K = 100  # samples per position: a position mean has sd noise_sd / sqrt(K)
@@ -229,7 +238,7 @@ def test_errors(mag):
 def test_laplace_method_summary(mag):
     post = posterior(mag.mag, 481.25, method="laplace", sensor="mag", units="mG", seed=2)
     s = post.summary
-    assert list(s) == CONTRACT_KEYS
+    assert list(s) == CONTRACT_KEYS + CHECK_KEYS
     assert all(s[k] is None for k in SAMPLER_FIELDS)
     assert s["method"] == "laplace" and s["sensor"] == "mag"
     for k in PARAM_KEYS:
@@ -345,7 +354,7 @@ def test_cli_laplace_round_trip(run_cli, session_csv, tmp_path):
                                 "--method", "laplace", "--json", out, "--samples", npz)
     assert code == 0, err
     rec = json.loads(out.read_text())
-    assert list(rec) == CONTRACT_KEYS
+    assert list(rec) == CONTRACT_KEYS + CHECK_KEYS
     assert rec["format"] == "jaxcal.posterior" and rec["version"] == 1
     assert rec["sensor"] == "acc" and rec["units"] == "mg" and rec["reference"] == 1000.0 and rec["method"] == "laplace"
     assert list(rec["params"]) == list(PARAM_KEYS) and list(rec["laplace_sd"]) == list(PARAM_KEYS)
@@ -364,10 +373,10 @@ def test_cli_mcmc_round_trip(run_cli, session_csv, tmp_path):
     assert code == 0, err
     assert "autocorrelation times" in err  # 400 steps is short: the warning says so
     rec = json.loads(out.read_text())
-    assert list(rec) == CONTRACT_KEYS
+    assert list(rec) == CONTRACT_KEYS + CHECK_KEYS
     assert rec["method"] == "mcmc" and rec["walkers"] == 24 and rec["steps"] == 400 and rec["seed"] == 7
     assert 0 < rec["acceptance_fraction"] < 1 and isinstance(rec["n_effective"], int)
-    assert list(rec["autocorr_time"]) == list(PARAM_KEYS)
+    assert list(rec["autocorr_time"]) == list(PARAM_KEYS) + ["noise_sd"]  # τ of every sampled quantity
     assert all(set(v) == STAT_KEYS for v in rec["params"].values())
     z = load_samples(npz, "mag")
     assert z["samples"].shape[1] == 10 and z["sensor"] == "mag" and z["units"] == "mG"
@@ -450,13 +459,15 @@ def test_coverage_of_95_percent_intervals():
     36 acc positions, each the mean of 100 samples): the 95 % intervals contain the true
     parameter 93–97 % of the time, pooled over the nine parameters. Laplace for 600 unit fits
     (noise estimated; and noise fixed at the true position sd, per-sample sd / √100), emcee
-    for 16 of the units."""
+    for 16 of the units (4000 steps: the chain must be 50 τ of every sampled quantity)."""
     hits, laps, data = {}, {}, {}
     # Laplace, noise estimated (Student t): 200 mag + 200 acc units
     for sensor, ref, seeds in (("mag", 481.25, range(1000, 1200)), ("acc", 1000.0, range(2000, 2200))):
         sims, y, truth = _units(sensor, seeds)
         lap = laplace_batch(y, ref)
         assert bool(np.all(lap.ok))
+        # issue 18: good sessions are answered, and flagged rarely (each check's alpha is 1e-3)
+        assert np.mean(np.asarray(lap.flagged)) <= 0.02, [f for f in lap.flags if f]
         hits[f"laplace {sensor}"] = _covered(lap.q025, lap.q975, truth)
         laps[sensor], data[sensor] = lap, (seeds, y, truth, ref)
         # the noise sd's interval (σ² ~ ν σ̂² / χ²_ν) covers the position sd too
@@ -478,7 +489,8 @@ def test_coverage_of_95_percent_intervals():
         seeds, y, truth, ref = data[sensor]
         lap = laps[sensor]
         for i in range(8):
-            post = posterior(y[i], ref, walkers=32, steps=2500, seed=int(seeds[i]), warn=False, progress=False)
+            # 4000 steps: τ of the noise sd (≈ 55–65 steps, counted since issue 18) needs 50 τ
+            post = posterior(y[i], ref, walkers=32, steps=4000, seed=int(seeds[i]), warn=False, progress=False)
             s = post.summary
             lo = np.array([s["params"][k]["q025"] for k in PARAM_KEYS]) * to_model
             hi = np.array([s["params"][k]["q975"] for k in PARAM_KEYS]) * to_model
