@@ -263,3 +263,26 @@ def test_hard_cases_are_refused_or_flagged():
     print("refused or flagged:", {k: f"{100 * v:.1f} %" for k, v in said.items()})
     for k, v in said.items():
         assert v >= 0.99, (k, v)
+
+
+def test_cli_posterior_infers_the_sensor_and_takes_no_progress(run_cli, tmp_path):
+    """As calibrate does, posterior takes the one sensor of a file without --sensor; and
+    --no-progress (or a redirected stderr) never draws a bar (issue 19)."""
+    from jaxcal.sim.demo import data_file
+
+    code, out, err = run_cli("posterior", data_file("adis16405_mag.csv"), "--reference", "481.25", "--method",
+                             "laplace", "--json", tmp_path / "p.json", "--no-progress")
+    assert code == 0, err
+    assert "sensor mag" in out and "\r" not in err
+
+
+def test_progress_bars_only_on_a_terminal(monkeypatch):
+    import sys
+
+    from jaxcal.apps.posterior import sampler
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False)
+    assert sampler._want_progress(None, 1e6) is False  # a long run into a log: no bar
+    assert sampler._want_progress(False, 1e6) is False
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert sampler._want_progress(None, 0.1) is False  # a short run: no bar

@@ -18,9 +18,13 @@ estimate far from the data sheet's (for a mean of K samples: K from a file with 
 rows per position, or --samples-per-position K)."""
 
 
+import argparse
+
+
 def add_arguments(p):
     p.add_argument("file", metavar="FILE.csv")
-    p.add_argument("--sensor", required=True, choices=("acc", "mag"), help="which sensor's columns to use")
+    p.add_argument("--sensor", choices=("acc", "mag"),
+                   help="which sensor's columns to use (not needed for a file with one sensor or x,y,z)")
     p.add_argument("--reference", required=True, metavar="VALUE",
                    help="the known magnitude |y| in the data's units (e.g. 1000 for mg, the local field in mG)")
     p.add_argument("--walkers", type=int, default=32, metavar="W", help="emcee walkers (default 32; at least 2 x parameters)")
@@ -38,6 +42,12 @@ def add_arguments(p):
     p.add_argument("--json", required=True, metavar="OUT.json", help="write the posterior JSON")
     p.add_argument("--samples", metavar="OUT.npz", help="write the samples (NPZ, JSON units)")
     p.add_argument("--plot", metavar="corner.png", help="write a corner plot (needs matplotlib)")
+    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="emcee's progress bar on stderr (default: when stderr is a terminal and the run is long; "
+                        "--no-progress never)")
+    p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN, infinite or empty values")
+    p.add_argument("--all-rows", action="store_true",
+                   help="take every row of a raw recording (t, seq columns) as a position, instead of refusing it")
 
 
 def run(args):
@@ -55,7 +65,9 @@ def run(args):
 
     if args.plot and importlib.util.find_spec("matplotlib") is None:
         raise InputError("--plot needs matplotlib: pip install 'jaxcal[plot]' (or leave out --plot)")
-    pos = read_positions(args.file, args.sensor)
+    pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid, all_rows=args.all_rows)
+    if pos.dropped:
+        print(f"jaxcal posterior: skipped {pos.dropped} invalid row(s)", file=sys.stderr)
     ref = parse_reference(args, pos.units)
     k = args.samples_per_position
     if k is not None and k < 1:
@@ -67,7 +79,8 @@ def run(args):
         warnings.simplefilter("always")
         post = posterior(pos.xyz, ref, method=args.method, noise_sd=args.noise_sd, walkers=args.walkers,
                          steps=args.steps, seed=args.seed, sensor=pos.sensor, units=pos.units,
-                         samples_per_position=k if k is not None else file_k, prior=args.prior)
+                         samples_per_position=k if k is not None else file_k, prior=args.prior,
+                         progress=args.progress)
     flags = set(post.summary["flags"])
     for w in caught:
         kind = "flag" if str(w.message) in flags else "warning"

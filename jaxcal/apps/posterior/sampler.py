@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
 import time
 import warnings
 
@@ -143,8 +144,10 @@ def _laplace_summary(lap: Laplace):
 
 
 def _want_progress(progress, est_seconds):
+    """A progress bar: as asked, else only for a long run drawn on a terminal (never into a
+    redirected log, where its carriage returns pile up)."""
     if progress is None:
-        if est_seconds < PROGRESS_AFTER_S:
+        if est_seconds < PROGRESS_AFTER_S or not sys.stderr.isatty():
             return False
         import importlib.util
 
