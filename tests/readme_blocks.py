@@ -12,9 +12,9 @@ a later block may use a file an earlier one wrote. Comparison is exact except fo
 µs, us, min; also per unit, "s/unit") is masked, and so is anything a block's directive
 masks. A directive is an HTML comment on the line before the block:
 
-* `<!-- readme: bench -->` — a benchmark: its numbers are timings and ratios on a noisy
-  machine, so it is regenerated with `--update --bench` and not compared (the check only
-  makes sure the command exists);
+* `<!-- readme: bench -->` — a benchmark (so is every block that runs `python benchmarks/`):
+  its numbers are timings and ratios on a noisy machine, so it is regenerated with
+  `--update --bench` and not compared (the check only makes sure the script exists);
 * `<!-- readme: mask REGEX -->` — mask what REGEX matches in this block (e.g. a column of
   milliseconds).
 """
@@ -39,7 +39,7 @@ DIRECTIVE = re.compile(r"<!--\s*readme:\s*(bench|mask\s+(.+?))\s*-->")
 class Block:
     def __init__(self, start: int, end: int, lines: list[str], directive: str | None):
         self.start, self.end, self.lines = start, end, lines  # README line indices of the fences
-        self.bench = directive == "bench"
+        self.bench = directive == "bench" or any(c.startswith("python benchmarks/") for c in self.commands())
         self.mask = re.compile(directive.split(None, 1)[1]) if directive and directive.startswith("mask") else None
 
     def commands(self) -> list[str]:
