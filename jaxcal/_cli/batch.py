@@ -13,7 +13,8 @@ alpha_zx_deg,alpha_zy_deg,sf_x,sf_y,sf_z,b_x,b_y,b_z,n_positions,flags
 Flags: unreadable_input, too_few_positions, nonfinite_input, reference_mismatch,
 degenerate_geometry (those units are not fitted), not_converged, nonfinite_result,
 ill_conditioned, weak_coverage, and qa_max_rmse, qa_max_sigma, qa_max_angle, qa_sf_range,
-qa_max_bias for the thresholds given. --json-dir gets the calibration JSON of every fitted
+qa_max_bias for the thresholds given; not_identifiable (the positions do not determine some
+parameter, or the fit is implausible; not written as a calibration). --json-dir gets the calibration JSON of every fitted
 unit (DIR/<unit>.json, with `unit` and `flags` added).
 
 Exit code 0 when every unit passed, 1 when some were flagged (the CSV is complete either
@@ -53,6 +54,10 @@ def add_arguments(p):
     p.add_argument("--max-steps", type=int, default=256, help="step limit of the iterative solvers (default 256)")
     p.add_argument("--drop-invalid", action="store_true",
                    help="skip NaN/infinite rows instead of flagging their unit nonfinite_input")
+    from .calibrate import add_robust_argument, add_units_arguments
+
+    add_units_arguments(p)
+    add_robust_argument(p)
     p.add_argument("--dask", metavar="ADDRESS", help="run the chunks on a Dask cluster (scheduler address)")
     p.add_argument("--chunk-size", type=int, default=None, metavar="N", help="units per jitted call")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -128,10 +133,16 @@ def run(args):
             min_per_quadrant=args.min_per_quadrant, max_angle_deg=args.max_angle_deg,
             max_sf_deviation=args.max_sf_deviation, max_bias=args.max_bias)
     client = _connect(args.dask) if args.dask else None
+    engine = engine_from_args(args)
+    if args.robust:
+        from ..core.engines import Robust
+
+        engine = Robust(inner=engine, loss=args.robust)
     try:
-        res = calibrate_batch(inp.positions, ref, mask=inp.mask, unit=inp.unit, method=engine_from_args(args),
+        res = calibrate_batch(inp.positions, ref, mask=inp.mask, unit=inp.unit, method=engine,
                               noise_sd=args.noise_sd, drop_invalid=args.drop_invalid, qa=qa,
-                              chunk_size=args.chunk_size, client=client, progress=args.progress)
+                              chunk_size=args.chunk_size, client=client, progress=args.progress,
+                              input_units=args.input_units)
     finally:
         if client is not None:
             client.close()

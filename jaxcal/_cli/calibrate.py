@@ -19,12 +19,30 @@ def add_arguments(p):
                    help="per-axis noise sd of one position's reading, for the Cramer-Rao bound (default: from the residuals)")
     p.add_argument("--max-steps", type=int, default=256, help="step limit of the iterative solvers (default 256)")
     p.add_argument("--drop-invalid", action="store_true", help="skip rows with NaN or infinite values")
+    add_units_arguments(p)
+    add_robust_argument(p)
+    p.add_argument("--prior", choices=("datasheet",), default=None,
+                   help="where the positions do not determine a parameter, fit the MAP estimate under the "
+                        "ADIS16405 data sheet's tolerances (needs --sensor or acc_*/mag_* columns) instead of "
+                        "refusing; the JSON marks the prior-dominated parameters")
     p.add_argument("--json", metavar="OUT.json", help="write the calibration JSON")
     from ..apps.igrf import UNIT_CHOICES, add_place_arguments
 
     add_place_arguments(p, "reference (--reference igrf)")
     p.add_argument("--field-units", choices=UNIT_CHOICES, default=None,
                    help="units of an x,y,z file's readings for --reference igrf (mag_* columns are mG)")
+
+
+def add_units_arguments(p):
+    p.add_argument("--input-units", choices=("counts",), default=None,
+                   help="the readings are raw counts (or any unit other than the reference's): the scale factors "
+                        "then convert to the reference's units (--reference in physical units, e.g. 1000 mg); "
+                        "default: the readings are in the reference's units")
+
+
+def add_robust_argument(p):
+    p.add_argument("--robust", choices=("huber", "cauchy"), default=None,
+                   help="a robust fit (IRLS around --method) that outlier positions do not pull")
 
 
 def engine_from_args(args):
@@ -91,25 +109,37 @@ def run(args):
         raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        res = calibrate(pos.xyz, ref, method=engine_from_args(args), noise_sd=args.noise_sd)
+        res = calibrate(pos.xyz, ref, method=engine_from_args(args), noise_sd=args.noise_sd,
+                        input_units=args.input_units, prior=args.prior, sensor=pos.sensor, robust=args.robust)
     for w in caught:
         print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
     u = pos.units or "units"
-    label = engine_from_args(args).label
+    iu = res.input_units or u  # the biases' (input) units; the output is in the reference's
+    label = engine_from_args(args).label + (f" (robust {args.robust})" if args.robust else "")
     state = "converged" if res.converged else "NOT CONVERGED"
-    print(f"{pos.path}: {res.n_positions} positions, sensor {pos.sensor or '-'}, reference {ref:g} {u}")
+    print(f"{pos.path}: {res.n_positions} positions, sensor {pos.sensor or '-'}, reference {ref:g} {u}"
+          + (f", readings in {res.input_units}" if res.input_units else ""))
+    if res.prior:
+        print(f"MAP estimate with the {res.prior} prior; prior-dominated: "
+              f"{', '.join(res.diagnostics['prior_dominated']) or 'none'}")
     print(f"method {label}: {state} ({res.reason}), {res.iterations} iterations"
           + (f", {res.evaluations} sigma evaluations" if res.evaluations else ""))
     d = model.to_dict(res.params)
     for k in model.PARAM_KEYS:
-        unit = "deg" if k.endswith("_deg") else ("" if k.startswith("sf") else u)
+        unit = "deg" if k.endswith("_deg") else ((f"{u}/{iu}" if res.input_units else "") if k.startswith("sf") else iu)
         crb = res.crb_sd.get(k)
         print(f"  {k:<13} {d[k]:>12.6g} {unit:<4}" + (f"  (CRB sd {crb:.2g})" if crb is not None else ""))
     print(f"  sigma {res.sigma_before:.6g} -> {res.sigma_after:.6g} {u}^2;  RMSE {res.rmse_before:.4g} -> {res.rmse_after:.4g} {u}")
     cond = res.diagnostics["condition_number"]
-    print(f"  noise sd {res.noise_sd:.3g} {u} ({res.noise_sd_source}); Jacobian condition number "
+    print(f"  noise sd {res.noise_sd:.3g} {iu} ({res.noise_sd_source}); Jacobian condition number "
           + (f"{cond:.3g}" if cond is not None else "inf"))
+    outliers = res.diagnostics.get("outliers") or []
+    for o in outliers:
+        print(f"  outlier: position {int(pos.position_ids[o['position']]) if pos.position_ids is not None else o['position']}"
+              f" ({o['reason']})")
+    if outliers:
+        print(f"  ({res.diagnostics['outlier_note']})")
     if args.json:
-        save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units))
+        save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units))  # units: the calibrated output's
         print(f"wrote {args.json}")
     return 0 if res.converged else 1

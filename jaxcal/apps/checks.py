@@ -20,10 +20,67 @@ _KNOWN_MAGNITUDES = [
 ]
 
 
-def guess_units(median_norm: float) -> str:
-    """What units a set of readings with this median magnitude looks like."""
-    best = min(_KNOWN_MAGNITUDES, key=lambda kv: abs(math.log(median_norm / kv[0])))
+def guess_units(magnitude: float) -> str:
+    """What units a magnitude looks like (a fitted sphere radius, or a reference)."""
+    best = min(_KNOWN_MAGNITUDES, key=lambda kv: abs(math.log(magnitude / kv[0])))
     return best[1]
+
+
+#: `input_units` values that mean "the readings are not in the reference's units": the
+#: scale factors then carry the conversion (issue 14).
+COUNTS = "counts"
+
+
+def sphere_fits(y, mask=None) -> tuple[np.ndarray, np.ndarray]:
+    """Centre (..., 3) and radius (...) of the sphere through the positions y (..., m, 3)
+    (valid rows `mask` (..., m); linear least squares on |y|² = 2 c·y + k, centred and
+    scaled), vectorised over leading unit axes in numpy: the host checks must not compile
+    anything. The radius is the scale of the data whatever the hard iron (the centre);
+    NaN where the rows do not define a sphere (fewer than four, or on one plane)."""
+    y = np.asarray(y, dtype=float)
+    ok = np.all(np.isfinite(y), axis=-1) if mask is None else np.asarray(mask, bool) & np.all(np.isfinite(y), axis=-1)
+    w = ok.astype(float)
+    n = np.maximum(w.sum(-1), 1.0)
+    ys = np.where(ok[..., None], y, 0.0)
+    c0 = ys.sum(-2) / n[..., None]
+    x = np.where(ok[..., None], ys - c0[..., None, :], 0.0)
+    s = np.sqrt((x * x).sum((-2, -1)) / n)
+    s = np.where(s > 0, s, 1.0)
+    x = x / s[..., None, None]
+    A = np.concatenate([2 * x, w[..., None]], axis=-1)
+    b = (x * x).sum(-1) * w
+    G = np.einsum("...mi,...mj->...ij", A, A)
+    rhs = np.einsum("...mi,...m->...i", A, b)
+    with np.errstate(all="ignore"):
+        cond = np.linalg.cond(G)
+        sol = np.linalg.solve(G + np.where(np.isfinite(cond), 0.0, 1.0)[..., None, None] * np.eye(4), rhs[..., None])[..., 0]
+        c = sol[..., :3]
+        r = s * np.sqrt(sol[..., 3] + (c * c).sum(-1))
+    bad = ~(cond < 1e12) | (ok.sum(-1) < 4)
+    return np.where(bad[..., None], np.nan, c0 + s[..., None] * c), np.where(bad, np.nan, r)
+
+
+def reference_message(radius: float, reference: float, *, fitted: bool = True) -> str:
+    """Why a reference does not match data of this fitted radius, naming the units each
+    looks like (once, consistently)."""
+    what = "the radius of the sphere fitted to the data" if fitted else "the data's magnitude"
+    data_u, ref_u = guess_units(radius), guess_units(reference)
+    head = (f"{what} is {radius:.6g} but the reference is {reference:.6g} (more than {REFERENCE_TOLERANCE:.0%} "
+            f"apart; the fit allows any hard iron)")
+    if data_u == ref_u:
+        return (f"{head}: both look like {data_u}, so the reference value is wrong for these data (another "
+                "place's field? another sensor's data?); check the reference")
+    return (f"{head}: the data look like {data_u}, the reference like {ref_u}; give the reference in the "
+            f"data's units, or, for readings in counts or another unit than the reference's, pass "
+            f"input_units='{COUNTS}' (--input-units {COUNTS})")
+
+
+def check_input_units(input_units) -> str | None:
+    """None (the readings are in the reference's units) or 'counts'."""
+    if input_units is None or input_units == COUNTS:
+        return input_units
+    raise InputError(f"input_units must be None (the reference's units) or {COUNTS!r} (raw counts or any other "
+                     f"unit: the scale factors carry the conversion), got {input_units!r}")
 
 
 def check_reference(reference) -> float:
@@ -64,8 +121,12 @@ def check_dof(m: int, noise_fixed: bool) -> None:
         )
 
 
-def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS) -> np.ndarray:
-    """Refuse data that cannot determine the nine parameters; returns y as float (m, 3)."""
+def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS, input_units: str | None = None) -> np.ndarray:
+    """Refuse data that cannot determine the nine parameters; returns y as float (m, 3).
+
+    The reference is compared with the radius of a sphere fitted to the data (so a centre,
+    the hard iron, of any size is accepted), unless `input_units` says the readings are in
+    other units than the reference ('counts')."""
     y = np.asarray(y, dtype=float)
     if y.ndim != 2 or y.shape[1] != 3:
         raise InputError(f"positions must be an (m, 3) array, got shape {y.shape}")
@@ -74,13 +135,7 @@ def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS) -> np.ndar
         raise InputError(f"position {bad[0]} is NaN or infinite ({bad.size} such); remove those rows")
     reference = check_reference(reference)
     check_count(len(y), min_positions)
-    med = float(np.median(np.linalg.norm(y, axis=1)))
-    if med == 0 or abs(med - reference) > REFERENCE_TOLERANCE * reference:
-        hint = f"; the data look like {guess_units(med)}" if med > 0 else ""
-        raise InputError(
-            f"median |y| of the data is {med:.6g} but the reference is {reference:.6g} "
-            f"(more than {REFERENCE_TOLERANCE:.0%} apart){hint}: give the reference in the data's units"
-        )
+    input_units = check_input_units(input_units)
     c = y - y.mean(axis=0)
     sv = np.linalg.svd(c, compute_uv=False)  # numpy: the host check must not compile anything
     pl = float(sv[-1] / sv[0])
@@ -89,6 +144,14 @@ def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS) -> np.ndar
             f"all positions lie on one plane or one cone (singular value ratio {pl:.2g}): the nine "
             "parameters are not determined; add positions rotated about the other axes"
         )
+    if input_units is None:
+        _, radius = sphere_fits(y)
+        radius = float(radius)
+        if not radius > 0:
+            raise InputError("the positions do not define a sphere (all on one plane?): add positions rotated "
+                             "about the other axes")
+        if abs(radius - reference) > REFERENCE_TOLERANCE * reference:
+            raise InputError(reference_message(radius, reference))
     return y
 
 
@@ -98,3 +161,81 @@ def coverage_report(counts) -> tuple[bool, str]:
     ok = bool((counts >= MIN_PER_QUADRANT).all())
     txt = "; ".join(f"{a}: {'/'.join(str(int(c)) for c in row)}" for a, row in zip("xyz", counts))
     return ok, txt
+
+
+# --- identifiability and plausibility (issue 14) ------------------------------------------------
+
+from ..core.diagnostics import MAX_ANGLE_DEG, MAX_SF_RATIO, SF_RANGE  # noqa: E402  (see diagnostics.plausible)
+
+_AXES_OF = {"alpha_yx_deg": "xy", "alpha_zx_deg": "xz", "alpha_zy_deg": "yz", "sf_x": "x", "sf_y": "y",
+            "sf_z": "z", "b_x": "x", "b_y": "y", "b_z": "z"}
+
+
+def implausible(vector, centre, radius) -> list[str]:
+    """What makes a fitted vector (model units, the reference's units) physically
+    implausible, in words ([] when nothing does): `diagnostics.plausible`, explained."""
+    v = np.asarray(vector, dtype=float)
+    if not np.all(np.isfinite(v)):
+        return ["the fit is not finite"]
+    out = []
+    ang = np.degrees(np.abs(v[:3]))
+    if ang.max() > MAX_ANGLE_DEG:
+        out.append(f"a non-orthogonality angle of {ang.max():.3g}° (more than {MAX_ANGLE_DEG:g}°)")
+    sf = v[3:6]
+    if sf.min() < SF_RANGE[0] or sf.max() > SF_RANGE[1] or sf.max() > MAX_SF_RATIO * sf.min():
+        out.append(f"scale factors {', '.join(f'{x:.3g}' for x in sf)} (outside [{SF_RANGE[0]:g}, {SF_RANGE[1]:g}] "
+                   f"or more than {MAX_SF_RATIO:g}× apart)")
+    if np.all(np.isfinite(centre)) and np.isfinite(radius):
+        d = float(np.linalg.norm(v[6:] - centre))
+        if d > radius:
+            out.append(f"a bias {d:.4g} from the centre of the data's sphere (radius {radius:.4g})")
+    return out
+
+
+def _motion_hint(keys) -> str:
+    axes = sorted({a for k in keys for a in _AXES_OF[k]})
+    which = " and ".join(axes)
+    return (f"add positions with the {which} ax{'is' if len(axes) == 1 else 'es'} pointing along and against the "
+            "reference direction (gravity or the field): turn the sensor on its sides and upside down, about "
+            "more than one axis, not only about one")
+
+
+def identifiability_report(rel_before, rel_after) -> dict:
+    """The `diagnostics["identifiability"]` object: CRB sd / plausible range per parameter
+    at the start and at the fit (`diagnostics.identifiability`), the limits, and the
+    parameters above them (at the fit)."""
+    from ..core.conventions import PARAM_KEYS
+    from ..core.diagnostics import IDENTIFY_LIMIT, WEAK_LIMIT
+
+    def d(rel):
+        return {k: (float(x) if math.isfinite(x) else None) for k, x in zip(PARAM_KEYS, np.asarray(rel, float))}
+
+    after = np.asarray(rel_after, float)
+    bad = ~(after <= IDENTIFY_LIMIT)
+    return {
+        "crb_over_range_before": d(rel_before), "crb_over_range_after": d(after),
+        "weak_limit": WEAK_LIMIT, "limit": IDENTIFY_LIMIT,
+        "not_determined": [k for k, b in zip(PARAM_KEYS, bad) if b],
+        "weak": [k for k, x, b in zip(PARAM_KEYS, after, bad) if not b and x > WEAK_LIMIT],
+    }
+
+
+def check_identifiable(report: dict, vector, centre, radius, *, hint_prior: bool = True) -> None:
+    """Refuse (`InputError`) a fit whose parameters the data do not determine
+    (`identifiability_report`) or that is physically implausible: the message names the
+    parameters and the motion to add. The posterior calls this through `fit_checked`."""
+    keys = report["not_determined"]
+    wrong = implausible(vector, centre, radius)
+    if not keys and not wrong:
+        return
+    parts = []
+    if keys:
+        rel = report["crb_over_range_after"]
+        worst = ", ".join(f"{k} ({'∞' if rel[k] is None else f'{rel[k]:.3g}'})" for k in keys)
+        parts.append(f"the positions do not determine {worst} (Cramér–Rao sd over its plausible range, limit "
+                     f"{report['limit']:g})")
+    if wrong:
+        parts.append("the fit ends at " + "; ".join(wrong))
+    keys = keys or ["sf_x", "sf_y", "sf_z"]
+    prior = "; or fit with the data sheet's prior (prior='datasheet', --prior datasheet)" if hint_prior else ""
+    raise InputError(f"{'; '.join(parts)}: no calibration from these data. {_motion_hint(keys).capitalize()}{prior}")

@@ -22,7 +22,8 @@ MIN_PER_QUADRANT = 3
 PLANARITY_LIMIT = 0.02
 #: Above this condition number of the Jacobian the parameters are not determined.
 CONDITION_LIMIT = 1e10
-#: A reference more than this far (relative) from the median |y| is refused.
+#: A reference more than this far (relative) from the radius of the sphere fitted to the data
+#: (`checks.sphere_fits`: any hard iron allowed) is refused.
 REFERENCE_TOLERANCE = 0.20
 
 
@@ -128,6 +129,74 @@ def crb_sd(vector, y, reference, noise_sd, mask=None, problem=None):
     F = crb_information(vector, y, reference, noise_sd, mask, problem)
     d = jnp.sqrt(jnp.diagonal(F))
     return jnp.sqrt(_linalg.inverse_diagonal(F / (d[:, None] * d[None, :]))) / d
+
+
+# --- identifiability (issue 14) ------------------------------------------------------------
+
+#: The plausible range of each parameter against which its Cramér–Rao sd is judged:
+#: angles 1° (4 × the ADIS16405 data sheet's 0.2–0.25° non-orthogonality), scale factors
+#: 5 % of their value (≈ 3 × the data sheet's sensitivity spread of 1.5–2 %), biases 5 % of
+#: the data's fitted radius (the accelerometer's 50 mg of 1 g; a magnetometer's hard iron
+#: is the board's, not the data sheet's). Relative, so that it holds in any units (counts).
+PLAUSIBLE_ANGLE = math.radians(1.0)
+PLAUSIBLE_SF = 0.05
+PLAUSIBLE_BIAS = 0.05
+#: Above this CRB sd / plausible range a parameter is *weakly determined* (a warning) ...
+WEAK_LIMIT = 1.0
+#: ... and above this it is *not determined*: refused (or fitted with a prior). Measured
+#: (36 positions, ADIS16405 noise): the paper's protocol 0.02–0.04; pitch and roll within
+#: ±40° 0.5–1.4 over ten seeds; a magnetometer turned about the vertical with 8° tilts
+#: 0.6–1.2; within ±25° (accelerometer) 18–20 after the fit (3.8–4.6 at the start); with
+#: 5° tilts (singular value ratio ≈ 0.1) 8–13 after (1.4–2.4 at the start).
+IDENTIFY_LIMIT = 3.0
+#: The noise sd behind the decision is at least this fraction of the radius: a fit that
+#: overfits (σ far below the noise) must not make its own parameters look determined.
+NOISE_FLOOR = 1e-4
+
+
+#: A fitted parameter set outside these is not a calibration, whatever the solver says:
+#: |angle| ≤ 30°, scale factors in [0.2, 5] and within a factor 3 of each other (the
+#: posterior's flat prior), the bias within one fitted radius of the sphere fit's centre.
+MAX_ANGLE_DEG, SF_RANGE, MAX_SF_RATIO = 30.0, (0.2, 5.0), 3.0
+
+
+def plausible(vector, centre, radius):
+    """Whether a fitted vector (model units, the reference's units) is physically
+    plausible (see `MAX_ANGLE_DEG`); traceable. `jaxcal.apps.checks.implausible` says why not."""
+    sf = vector[3:6]
+    ok = jnp.all(jnp.isfinite(vector)) & jnp.all(jnp.abs(vector[:3]) <= math.radians(MAX_ANGLE_DEG))
+    ok &= (jnp.min(sf) >= SF_RANGE[0]) & (jnp.max(sf) <= SF_RANGE[1]) & (jnp.max(sf) <= MAX_SF_RATIO * jnp.min(sf))
+    d = jnp.sqrt(jnp.sum((vector[6:] - centre) ** 2))
+    return ok & ~(d > radius)
+
+
+def plausible_range(vector, radius):
+    """(9,) model units: see `PLAUSIBLE_ANGLE`, `PLAUSIBLE_SF`, `PLAUSIBLE_BIAS`."""
+    return jnp.concatenate([jnp.full(3, PLAUSIBLE_ANGLE), PLAUSIBLE_SF * jnp.abs(vector[3:6]),
+                            jnp.full(3, PLAUSIBLE_BIAS * radius)])
+
+
+def identifiability_noise(start, vector, y, reference, noise_sd, mask=None):
+    """The noise sd behind the identifiability decision: `noise_sd` if given (not NaN),
+    else the smaller residual estimate at the data's closed-form start and at the fit (an
+    unconverged fit far from the optimum must not inflate it; `identifiability` floors it
+    against an overfit)."""
+    est = jnp.fmin(noise_sd_estimate(start, y, reference, mask), noise_sd_estimate(vector, y, reference, mask))
+    return jnp.where(jnp.isnan(noise_sd), est, noise_sd)
+
+
+def identifiability(vector, y, reference, noise_sd, mask=None, problem=None, radius=None):
+    """CRB sd / plausible range (9,) at `vector`, with the noise sd `noise_sd` (NaN: the
+    residual estimate at `vector`; `identifiability_noise`), floored at `NOISE_FLOOR` × the
+    radius. Above `IDENTIFY_LIMIT` the data do not determine that parameter; NaN or inf:
+    nothing does."""
+    ok = jnp.ones(y.shape[0], bool) if mask is None else mask
+    if radius is None:
+        radius = pb.sphere_fit(y, ok)[1]
+    est = noise_sd_estimate(vector, y, reference, ok)
+    noise = jnp.maximum(jnp.where(jnp.isnan(noise_sd), est, noise_sd), NOISE_FLOOR * radius)
+    rel = crb_sd(vector, y, reference, noise, ok, problem) / plausible_range(vector, radius)
+    return jnp.where(jnp.isfinite(rel), rel, jnp.inf)
 
 
 def sd_to_dict(sd) -> dict[str, float]:

@@ -48,7 +48,7 @@ Flags (`FLAGS`; a bit mask per unit in `BatchResult.flags`, names by `flag_names
 | `unreadable_input` | the unit's file could not be read (directory input); no fit |
 | `too_few_positions` | fewer than 9 valid positions; no fit |
 | `nonfinite_input` | a position is NaN or infinite (`drop_invalid=True` skips such rows instead); no fit |
-| `reference_mismatch` | median \\|y\\| more than 20 % from the reference (other units?), or a reference that is not a positive number; no fit |
+| `reference_mismatch` | the radius of the sphere fitted to the unit's positions (any hard iron allowed) more than 20 % from the reference (other units?), or a reference that is not a positive number; no fit |
 | `degenerate_geometry` | the positions lie on one plane or one cone (planarity below `PLANARITY_LIMIT`); no fit |
 | `not_converged` | the solver stopped without converging (see the reason) |
 | `nonfinite_result` | the fitted parameters or σ are NaN or infinite |
@@ -56,8 +56,9 @@ Flags (`FLAGS`; a bit mask per unit in `BatchResult.flags`, names by `flag_names
 | `weak_coverage` | fewer than `QA.min_per_quadrant` positions in some quadrant per axis (the paper's rule) |
 | `qa_max_rmse`, `qa_max_sigma` | RMSE after (units) / σ after (units²) above the threshold |
 | `qa_max_angle`, `qa_sf_range`, `qa_max_bias` | a parameter outside its production limit |
+| `not_identifiable` | the positions do not determine some parameter (Cramér–Rao sd above `IDENTIFY_LIMIT` × its plausible range, `diagnostics.identifiability`) or the fit is physically implausible (`diagnostics.plausible`): fitted, then withheld (NaN), as `calibrate` refuses it |
 
-The first five are *refusals*: the unit is not fitted and its parameters, σ and RMSE after
+The first five and `not_identifiable` are *refusals*: the unit's parameters, σ and RMSE after
 are NaN (σ and RMSE before are still computed from its valid positions). The others keep the
 fit. A unit passes when it has no flag.
 """

@@ -30,9 +30,11 @@ FLAGS = (
     "qa_max_angle",
     "qa_sf_range",
     "qa_max_bias",
+    "not_identifiable",
 )
-#: Flags that mean the unit was not fitted.
-REFUSALS = FLAGS[:5]
+#: Flags that mean the unit was not fitted (`not_identifiable`, issue 14, is fitted and
+#: then withheld: appended last so that the other flags keep their bits).
+REFUSALS = FLAGS[:5] + ("not_identifiable",)
 BIT = {name: 1 << i for i, name in enumerate(FLAGS)}
 _REFUSED_MASK = sum(BIT[f] for f in REFUSALS)
 
@@ -116,11 +118,14 @@ class BatchResult:
     condition_number: np.ndarray
     planarity: np.ndarray
     median_norm: np.ndarray
+    radius: np.ndarray  # the fitted sphere radius the reference is checked against (checks.sphere_fits)
+    identifiability: np.ndarray  # (n, 9) CRB sd / plausible range at the fit (diagnostics.identifiability)
     coverage_before: np.ndarray
     coverage_after: np.ndarray
     flags: np.ndarray
     qa: QA
     notes: dict = dataclasses.field(default_factory=dict)  # unit index → why it was not read
+    input_units: str | None = None  # 'counts': see calibrate_batch
 
     def __len__(self):
         return len(self.unit)
@@ -173,15 +178,22 @@ class BatchResult:
             return (f"refused: {int(self.n_positions[i])} valid position(s); the nine-parameter model needs "
                     f"at least {MIN_POSITIONS}")
         if "reference_mismatch" in f:
-            med, ref = float(self.median_norm[i]), float(self.reference[i])
+            rad, ref = float(self.radius[i]), float(self.reference[i])
             if not (math.isfinite(ref) and ref > 0):
                 return f"refused: the reference must be a positive number, got {ref}"
-            hint = f"; the data look like {checks.guess_units(med)}" if med > 0 else ""
-            return (f"refused: median |y| {med:.6g} is more than {dg.REFERENCE_TOLERANCE:.0%} from the "
-                    f"reference {ref:.6g}{hint}")
+            if not rad > 0:
+                return "refused: the positions do not define a sphere"
+            return "refused: " + checks.reference_message(rad, ref)
         if "degenerate_geometry" in f:
             return (f"refused: the positions lie on one plane or one cone (singular value ratio "
                     f"{float(self.planarity[i]):.2g}); add positions rotated about the other axes")
+        if "not_identifiable" in f:
+            rel = [float(x) for x in self.identifiability[i]]
+            keys = [k for k, x in zip(model.PARAM_KEYS, rel) if not x <= dg.IDENTIFY_LIMIT]
+            what = (f"do not determine {', '.join(f'{k} ({x:.3g})' for k, x in zip(model.PARAM_KEYS, rel) if k in keys)}"
+                    f" (Cramér–Rao sd over its plausible range, limit {dg.IDENTIFY_LIMIT:g})" if keys
+                    else "give a physically implausible fit")
+            return f"refused: the positions {what}; " + checks._motion_hint(keys or ["sf_x", "sf_y", "sf_z"])
         return self._status_reason(int(self.status[i]))
 
     def _status_reason(self, code: int) -> str:
@@ -231,7 +243,7 @@ class BatchResult:
             rmse_before=float(self.rmse_before[i]), rmse_after=float(self.rmse_after[i]),
             residuals=None, reference=float(self.reference[i]), n_positions=int(self.n_positions[i]),
             noise_sd=float(self.noise_sd[i]), noise_sd_source="given" if self.noise_sd_given else "residuals",
-            crb_sd=crb, diagnostics=diagnostics,
+            crb_sd=crb, diagnostics=diagnostics, input_units=self.input_units,
         )
 
     def record(self, i, *, sensor=None, units=None) -> dict:

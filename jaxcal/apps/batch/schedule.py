@@ -36,7 +36,8 @@ def _next_chunk(n: int, chunk_size: int, n_dev: int) -> int:
 
 def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, noise_sd=None,
                     drop_invalid: bool = False, qa: QA | None = None, chunk_size: int | None = None,
-                    devices=None, client=None, progress: bool | None = None) -> BatchResult:
+                    devices=None, client=None, progress: bool | None = None,
+                    input_units: str | None = None) -> BatchResult:
     """Calibrate many units at once.
 
     **Arguments:**
@@ -52,11 +53,15 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
     - `client`: a `distributed.Client`: run the chunks on its workers.
     - `progress`: a tqdm progress bar (default: for runs of more than a few chunks when
       stderr is a terminal).
+    - `input_units`: `"counts"` for readings in other units than the reference (as
+      `calibrate`): each unit is scaled to the reference by its fitted radius, fitted, and
+      its parameters scaled back (scale factors in reference units per input unit).
 
     **Returns:** a `BatchResult`, one entry per input unit in input order. Bad units are
     flagged (see the module docstring), never raised.
     """
     engine = engines.get(method)
+    input_units = checks.check_input_units(input_units)
     qa = qa or QA()
     if isinstance(positions, (list, tuple)):
         if mask is not None:
@@ -90,6 +95,7 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
     mp = max(m, MIN_POSITIONS)  # at least nine rows, so that a stand-in unit is a problem
 
     out = {k: np.empty((n, *s), d) for k, (s, d) in _OUTPUTS.items()}
+    scale = np.ones(n)  # counts: the factor each unit's readings were scaled by
 
     def load(start):
         stop = min(start + chunk, n)
@@ -102,6 +108,12 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
         ref[: stop - start] = reference[start:stop]
         ns = np.full(chunk, np.nan)
         ns[: stop - start] = noise[start:stop]
+        if input_units is not None and stop > start:
+            k = np.ones(chunk)
+            r = checks.sphere_fits(y[: stop - start], msk[: stop - start])[1]
+            k[: stop - start] = np.where(r > 0, ref[: stop - start] / np.where(r > 0, r, 1.0), 1.0)
+            scale[start:stop] = k[: stop - start]
+            y, ns = y * k[:, None, None], ns * k
         return stop, (y, msk, ref, ns)
 
     def store(start, stop, res):
@@ -129,8 +141,13 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
         if bar is not None:
             bar.close()
 
+    if input_units is not None:  # back to the readings' units (see calibration._count_scale)
+        f = np.concatenate([np.ones((n, 3)), scale[:, None] * np.ones((n, 3)), 1 / scale[:, None] * np.ones((n, 3))], axis=1)
+        out["vector"] = out["vector"] * f
+        out["crb_sd"] = out["crb_sd"] * f
+        out["noise_sd"] = out["noise_sd"] / scale
     r = BatchResult(engine=engine, unit=unit, reference=reference,
-                    noise_sd_given=noise_sd is not None, qa=qa, **out)
+                    noise_sd_given=noise_sd is not None, qa=qa, input_units=input_units, **out)
     r.flags |= qa_flags(r, qa)
     return r
 

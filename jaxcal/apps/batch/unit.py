@@ -14,6 +14,7 @@ from ...core import engines, model
 from ...core import problem as pb
 from ...core.engines import AbstractEngine
 from ...core.model import MIN_POSITIONS
+from ..checks import sphere_fits
 from .result import BIT
 
 #: Default units per jitted call (per device): measured on a 2-core CPU (benchmarks/batch.py),
@@ -25,7 +26,8 @@ _OUTPUTS = {  # name: (per-unit shape, dtype)
     "evaluations": ((), np.int32), "n_positions": ((), np.int32), "sigma_before": ((), float),
     "rmse_before": ((), float), "sigma_after": ((), float), "rmse_after": ((), float),
     "noise_sd": ((), float), "crb_sd": ((9,), float), "condition_number": ((), float),
-    "planarity": ((), float), "median_norm": ((), float), "coverage_before": ((3, 4), np.int16),
+    "planarity": ((), float), "median_norm": ((), float), "radius": ((), float),
+    "identifiability": ((9,), float), "coverage_before": ((3, 4), np.int16),
     "coverage_after": ((3, 4), np.int16), "flags": ((), np.uint32),
 }
 
@@ -40,9 +42,9 @@ def _filler(m: int) -> np.ndarray:
 
 
 def median_norms(y, mask) -> np.ndarray:
-    """Median |y| over the valid, finite rows of each unit (NaN when there are none): the
-    number `check_inputs` compares with the reference (the same arithmetic as its
-    `np.median(np.linalg.norm(y, axis=1))`), computed on the host while the device works
+    """Median |y| over the valid, finite rows of each unit (NaN when there are none), for
+    the CSV and the benchmarks (the reference is checked against the fitted radius,
+    `checks.sphere_fits`, since issue 14), computed on the host while the device works
     on the previous chunk; a median is a sort, which costs more per unit inside the vmapped
     program than here. Written per component: numpy's reductions over an axis of length 3
     cost more than the sort."""
@@ -57,9 +59,10 @@ def median_norms(y, mask) -> np.ndarray:
     return np.where(n > 0, (lo + hi) / 2, np.nan)
 
 
-def _unit(y, mask, reference, noise_sd, med, *, engine, drop_invalid):
+def _unit(y, mask, reference, noise_sd, med, radius=None, *, engine, drop_invalid):
     """Check, sanitise, fit and describe one unit (vmapped over units); `med` is its
-    `median_norms`."""
+    `median_norms`, `radius` its fitted sphere radius (`checks.sphere_fits`, what
+    `check_inputs` compares with the reference; None: the traced sphere fit's)."""
     m = y.shape[0]
     finite = jnp.all(jnp.isfinite(y), axis=-1)
     use = mask & finite
@@ -72,9 +75,12 @@ def _unit(y, mask, reference, noise_sd, med, *, engine, drop_invalid):
     # What check_inputs refuses, as flags.
     too_few = n < MIN_POSITIONS
     nonfinite = jnp.any(mask & ~finite) if not drop_invalid else jnp.asarray(False)
-    mismatch = ~ref_ok | ((n > 0) & ~(jnp.abs(med - ref) <= dg.REFERENCE_TOLERANCE * ref))
+    if radius is None:
+        radius = pb.sphere_fit(y0, use)[1]
     pl = dg.planarity(y0, use)
     degenerate = ~too_few & ~(pl >= dg.PLANARITY_LIMIT)
+    # The radius of a sphere through data on one plane means nothing: degenerate says it.
+    mismatch = ~ref_ok | ((n > 0) & ~too_few & ~degenerate & ~(jnp.abs(radius - ref) <= dg.REFERENCE_TOLERANCE * ref))
     refused = too_few | nonfinite | mismatch | degenerate
 
     # A refused unit is replaced by a perfect sphere, which converges at once and so never
@@ -84,14 +90,21 @@ def _unit(y, mask, reference, noise_sd, med, *, engine, drop_invalid):
     problem = pb.compress(ys, ref, ms)
     sol = engines.solve(engine, ys, ref, mask=ms, problem=problem)
     sm = dg.summary(sol.vector, ys, ref, ms, noise_sd, problem)
+    # Identifiability and plausibility at the fit, as calibrate's checks.check_identifiable.
+    centre, rad = pb.sphere_fit(ys, ms)
+    v0 = pb.initial_vector(ys, ref, ms, problem)
+    rel = dg.identifiability(sol.vector, ys, ref, dg.identifiability_noise(v0, sol.vector, ys, ref, noise_sd, ms),
+                             ms, problem, rad)
+    not_identifiable = ~refused & ~(jnp.all(rel <= dg.IDENTIFY_LIMIT) & dg.plausible(sol.vector, centre, rad))
     ident = model.Params.identity()
     nan = jnp.nan
-    fit = lambda x: jnp.where(refused, nan, x)
+    fit = lambda x: jnp.where(refused | not_identifiable, nan, x)
     bits = (too_few * BIT["too_few_positions"] + nonfinite * BIT["nonfinite_input"]
-            + mismatch * BIT["reference_mismatch"] + degenerate * BIT["degenerate_geometry"])
+            + mismatch * BIT["reference_mismatch"] + degenerate * BIT["degenerate_geometry"]
+            + not_identifiable * BIT["not_identifiable"])
     return {
         "vector": fit(sol.vector),
-        "status": jnp.where(refused, -1, sol.status).astype(jnp.int8),
+        "status": jnp.where(refused | not_identifiable, -1, sol.status).astype(jnp.int8),
         "iterations": jnp.where(refused, 0, sol.iterations).astype(jnp.int32),
         "evaluations": jnp.where(refused, -1, sol.evaluations).astype(jnp.int32),
         "n_positions": n.astype(jnp.int32),
@@ -104,6 +117,8 @@ def _unit(y, mask, reference, noise_sd, med, *, engine, drop_invalid):
         "condition_number": fit(sm["condition_number"]),
         "planarity": jnp.where(n > 0, pl, nan),
         "median_norm": med,
+        "radius": radius,
+        "identifiability": jnp.where(refused, nan, rel),
         "coverage_before": jnp.where(refused, 0, sm["coverage_before"]).astype(jnp.int16),
         "coverage_after": jnp.where(refused, 0, sm["coverage_after"]).astype(jnp.int16),
         "flags": bits.astype(jnp.uint32),
@@ -199,7 +214,7 @@ class _Sharded:
         """Start the chunk on every device (asynchronous); `collect` waits for it. The
         median |y| of each unit is computed here, on the host, while the devices may still
         be running the previous chunk."""
-        args = (y, mask, reference, noise_sd, median_norms(y, mask))
+        args = (y, mask, reference, noise_sd, median_norms(y, mask), sphere_fits(y, mask)[1])
         placed = [jax.device_put(a, self.sharding) for a in args]
         shards = [sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0) for x in placed]
         return [self.fn(*(s.data for s in per_device)) for per_device in zip(*shards)]

@@ -17,6 +17,8 @@ problem (`jaxcal.core.problem`), and none re-derives them:
 * `ThinShell` — the paper's search (`default` or `faithful` mode), on σ of the full
   residuals.
 * `Ellipsoid` — a closed-form algebraic fit.
+* `Robust(inner=LM(), loss="cauchy")` — IRLS around an engine on the compressed problem,
+  for data with outlier positions (not in the registry: it modifies an engine).
 
 `ENGINES` is the registry: name → default engine. The CLI's `--method` choices, `jaxcal
 compare`, the batch's device rule and the tests' tables all come from it, so a new engine
@@ -36,6 +38,7 @@ from .lm import LM as LM
 from .lm import LevenbergMarquardt as LevenbergMarquardt
 from .optimistix import NormalCholesky as NormalCholesky
 from .optimistix import Optimistix as Optimistix
+from .robust import Robust as Robust
 from .thinshell import ThinShell as ThinShell
 
 #: name → default engine.

@@ -1,0 +1,202 @@
+"""`Robust`: a robust fit by iteratively reweighted least squares (IRLS) around any engine
+that works on the compressed problem (`LM`, `GaussNewton`, `Dogleg`, `BFGS`, `Optimistix`).
+
+    Robust(inner=LM(), loss="cauchy")        # calibrate(..., robust="cauchy") builds this
+
+Each round standardises the shared residuals rᵢ = |ŷᵢ|² − |y|² by their first-order sd
+(`diagnostics.residual_sd_factor`) and by a robust scale (1.4826 × their median absolute
+value: the noise sd an outlier cannot inflate), turns them into weights wᵢ = ψ(zᵢ)/zᵢ of the
+`loss`, and re-fits the compressed problem of the weighted rows (φ(xᵢ)·√wᵢ, the same ten
+residuals, `problem.Problem`) from the previous fit.
+
+* `huber`: wᵢ = min(1, k/|zᵢ|); convex, an outlier keeps the pull of a k-σ residual.
+* `cauchy`: wᵢ = 1 within ±k, beyond it a Cauchy tail 1/(1 + ((|zᵢ| − k)/k)²):
+  redescending, an outlier loses its pull.
+
+First, a start that the outliers do not pull: greedy backward elimination of up to
+`max_outliers` positions (each time the one whose removal lowers the studentised cost
+most, refitted from the previous fit); a removed position whose residual at the fit
+without it is beyond `REJECT_K` is rejected for good (re-weighting alone lets three 10–50 σ
+outliers among 21 positions pull the fit back), the others return. Then the IRLS rounds.
+
+`k` is in units of the robust noise sd. Its default, 4, keeps every weight at 1 on clean
+data with a probability of ≈ 99 % per 21-position unit — and a unit whose weights are all 1
+is fitted by exactly the inner engine's problem, so that on clean data the robust fit *is*
+the inner fit (benchmarks/robust.py measures both). Why a wrapper and not a registered
+method: it modifies any compressed-problem engine, and the registry's tables assert the
+least-squares optimum, which a robust fit by design is not.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .. import _linalg, model
+from .. import problem as pb
+from ._base import AbstractEngine, Solved
+from .lm import LM
+
+LOSSES = ("huber", "cauchy")
+
+
+def _sd_factor(vector, y):
+    from ..diagnostics import residual_sd_factor
+
+    return residual_sd_factor(vector, y)
+#: A position left out by the elimination is rejected for good when its prediction
+#: residual is beyond this many robust sds (or k, if larger): rare for clean data
+#: (benchmarks/robust.py counts how rare), certain for the 10–50 σ outliers of a steel desk.
+REJECT_K = 5.0
+#: The elimination refits once per row and candidate: only up to this many rows.
+ELIMINATE_MAX_ROWS = 128
+#: 1 / Φ⁻¹(3/4): a median absolute deviation times this estimates a normal sd.
+MAD_TO_SD = 1.4826
+
+
+def standardised_residuals(vector, y, reference, mask, w=None, scale="mad"):
+    """Studentised residuals rᵢ / (2|Mᵀŷᵢ| · s · √(1 − hᵢ)) (masked rows 0) and the robust
+    per-axis noise sd s: hᵢ is the leverage of position i in the (weighted, `w`) fit — with
+    9 parameters and 21 positions it averages 0.43, so a raw residual hides half of an
+    outlier — and s is 1.4826 × the median absolute studentised residual (which outliers
+    do not inflate). All written out (`_linalg`): no LAPACK call per unit under vmap."""
+    from ..diagnostics import residual_sd_factor
+
+    w = mask.astype(y.dtype) if w is None else jnp.where(mask, w, 0.0)
+    f = residual_sd_factor(vector, y)
+    ys = jnp.where(mask[:, None], y, 0.0)
+
+    def res(u):
+        return model.residuals(model.from_vector(pb.denormalise(u, reference)), ys, reference) / f
+
+    u = pb.normalise(vector, reference)
+    r = jnp.where(mask, res(u), 0.0)
+    J = jnp.where(mask[:, None], jax.jacfwd(res)(u), 0.0)
+    L = _linalg.cholesky(_linalg.gram(J * jnp.sqrt(w)[:, None]))
+    X = _linalg.solve_lower(L, J.T)  # (9, m): hᵢ = wᵢ |L⁻¹ Jᵢᵀ|²
+    h = jnp.sum(X * X, axis=0)  # Jᵢ (JᵀWJ)⁻¹ Jᵢᵀ
+    # A position in the fit: var rᵢ = 1 − wᵢhᵢ; one left out (w = 0): a prediction, 1 + hᵢ.
+    v = jnp.where(w > 0, jnp.clip(1.0 - w * h, 1e-6, 1.0), 1.0 + h)
+    t = jnp.where(mask, r / jnp.sqrt(v), 0.0)
+    if scale == "mad":
+        s = MAD_TO_SD * jnp.nanmedian(jnp.where(mask, jnp.abs(t), jnp.nan))
+    else:  # the weighted rms, on m − 9 degrees of freedom: efficient once the outliers are out
+        s = jnp.sqrt(jnp.sum(w * t * t) / jnp.maximum(jnp.sum(w) - 9, 1.0))
+    return t / jnp.where(s > 0, s, 1.0), s
+
+
+def weights(z, loss: str, k: float):
+    """IRLS weights ψ(z)/z of standardised residuals `z`: exactly 1 within ±k (so that
+    clean data are fitted by the plain least squares), beyond it Huber's k/|z| or a Cauchy
+    tail 1/(1 + ((|z| − k)/k)²)."""
+    a = jnp.abs(z)
+    if loss == "huber":
+        return jnp.where(a <= k, 1.0, k / jnp.where(a > 0, a, 1.0))
+    return jnp.where(a <= k, 1.0, 1.0 / (1.0 + ((a - k) / k) ** 2))
+
+
+def weighted_problem(y, problem: pb.Problem, w) -> pb.Problem:
+    """The compressed problem of the rows weighted by w (m,): the ten residuals of Σ wᵢ rᵢ²."""
+    F = pb.quadric_rows(y, problem.mask, problem.centre, problem.scale) * jnp.sqrt(w)[:, None]
+    return problem._replace(L=_linalg.cholesky(_linalg.gram(F)))
+
+
+class Robust(AbstractEngine):
+    """IRLS with `loss` ('huber' or 'cauchy', tuning `k` in robust noise sds) around `inner`
+    (an engine on the compressed problem; not Thin-Shell or the ellipsoid fit), `rounds`
+    re-weightings."""
+
+    inner: AbstractEngine = LM()
+    loss: str = "cauchy"
+    k: float = 4.0
+    rounds: int = 10
+    max_outliers: int = 3
+
+    def __check_init__(self):
+        from .ellipsoid import Ellipsoid
+        from .thinshell import ThinShell
+
+        if self.loss not in LOSSES:
+            raise ValueError(f"Robust: loss must be one of {', '.join(LOSSES)}, got {self.loss!r}")
+        if not (isinstance(self.k, (int, float)) and self.k > 0):
+            raise ValueError(f"Robust: k must be a positive number (robust noise sds), got {self.k!r}")
+        if not (isinstance(self.max_outliers, int) and self.max_outliers >= 0):
+            raise ValueError(f"Robust: max_outliers must be a non-negative integer, got {self.max_outliers!r}")
+        if not (isinstance(self.rounds, int) and self.rounds >= 1):
+            raise ValueError(f"Robust: rounds must be a positive integer, got {self.rounds!r}")
+        if isinstance(self.inner, (ThinShell, Ellipsoid, Robust)) or not isinstance(self.inner, AbstractEngine):
+            raise ValueError("Robust: inner must be an engine on the compressed problem (lm, gn, dogleg, bfgs or "
+                             f"Optimistix(...)), got {getattr(self.inner, 'label', type(self.inner).__name__)}")
+
+    @property
+    def uses_lapack(self):
+        return self.inner.uses_lapack
+
+    @property
+    def name(self) -> str:
+        return self.inner.name
+
+    @property
+    def label(self) -> str:
+        return f"{self.inner.label} (robust {self.loss}, k={self.k:g})"
+
+    def reason(self, status) -> str:
+        return self.inner.reason(status)
+
+    def run(self, y, problem, init, intervals) -> Solved:
+        mask = problem.mask
+        ref = problem.reference
+        first = self.inner.run(y, problem, init, intervals)
+
+        def fit_w(w, start):
+            return self.inner.run(y, weighted_problem(y, problem, w), start, intervals)
+
+        # 1. A start that outliers do not pull (IRLS from the least-squares fit cannot find
+        # them: with 9 parameters and 21 positions that fit spreads three outliers over
+        # every residual): greedy backward elimination of `max_outliers` positions, each
+        # time the one whose removal lowers the (studentised) cost most.
+        f = lambda v: model.residuals(model.from_vector(v), jnp.where(mask[:, None], y, 0.0), ref) / \
+            _sd_factor(v, y)
+        m = y.shape[0]
+        w = mask.astype(y.dtype)
+        v = first.vector
+        # One refit per candidate: for long logs (above `ELIMINATE_MAX_ROWS` rows) only the
+        # IRLS rounds run (an outlier among thousands of rows pulls the fit little).
+        for _ in range(self.max_outliers if m <= ELIMINATE_MAX_ROWS else 0):
+            cand = w[None, :] * (1.0 - jnp.eye(m, dtype=y.dtype))
+            vs = jax.vmap(lambda wc: fit_w(wc, v).vector)(cand)
+            cost = jax.vmap(lambda vv, wc: jnp.sum(wc * f(vv) ** 2))(vs, cand)
+            cost = jnp.where((w > 0) & mask & jnp.all(jnp.isfinite(vs), axis=1), cost, jnp.inf)
+            i = jnp.argmin(cost)
+            go = (jnp.sum(w) - 1 >= 9 + 3) & jnp.isfinite(cost[i])  # keep ≥ 3 dof
+            w = jnp.where(go, cand[i], w)
+            v = jnp.where(go, vs[i], v)
+        # 2. IRLS with the loss from there: weights from the residuals standardised by a
+        # robust scale, re-fits until the weights no longer change.
+        # A removed position whose residual at the fit without it is beyond k is an outlier
+        # for good (weight 0: re-weighting alone would let it pull the fit back); the others
+        # return, and the loss weighs every remaining position.
+        z, _ = standardised_residuals(v, y, ref, mask, w, "rms")
+        rejected = mask & (w == 0) & (jnp.abs(z) > jnp.maximum(self.k, REJECT_K))
+        w1 = jnp.where(mask & ~rejected, weights(z, self.loss, self.k), 0.0)
+        start = fit_w(w1, v)
+
+        def round_(carry, _):
+            sol, w_prev = carry
+            z, _ = standardised_residuals(sol.vector, y, ref, mask, w_prev, "rms")
+            w = jnp.where(mask & ~rejected, weights(z, self.loss, self.k), 0.0)
+            nxt = fit_w(w, sol.vector)
+            # Weights unchanged: the fit stands. A round that fails (not finite) keeps the
+            # previous fit too.
+            keep = jnp.all(w == w_prev) | ~jnp.all(jnp.isfinite(nxt.vector))
+            out = jax.tree.map(lambda a, b: jnp.where(keep, b, a), nxt, sol)
+            return (out._replace(iterations=sol.iterations + jnp.where(keep, 0, nxt.iterations)),
+                    jnp.where(keep, w_prev, w)), None
+
+        (sol, w_end), _ = jax.lax.scan(round_, (start, w1), None, length=self.rounds)
+        # 3. Every weight 1: no outlier, and the answer is the plain fit, bit for bit.
+        clean = jnp.all(jnp.where(mask, w_end == 1.0, True))
+        return jax.tree.map(lambda a, b: jnp.where(clean, a, b), first,
+                            sol._replace(iterations=first.iterations + sol.iterations))
+
+

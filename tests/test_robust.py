@@ -1,0 +1,100 @@
+"""Outliers (issue 14): the robust fit (`engines.Robust`, `calibrate(..., robust=...)`) and
+the per-position outlier list of the calibration JSON."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+import jaxcal
+from jaxcal.core import diagnostics as dg
+from jaxcal.core import engines, model
+from jaxcal.errors import InputError
+from jaxcal.sim import simulator
+
+FIELD = 481.25
+POS_SD = simulator.DATASHEET["mag"]["noise_sd"] / 10
+
+
+def _quiet(f, *a, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return f(*a, **kw)
+
+
+def _displaced(seed=0, where=(3, 9, 15), by=(30.0, -20.0, 12.0)):
+    """A magnetometer (paper protocol, 21 positions) with positions moved along the reading
+    by `by` noise sds (a steel desk adds to the field's magnitude)."""
+    sim = simulator.simulate(preset="adis16405-random", sensor="mag", seed=seed)
+    y = sim.mag.copy()
+    for i, d in zip(where, by):
+        y[i] += d * POS_SD * y[i] / np.linalg.norm(y[i])
+    return sim, y
+
+
+def _crb(sim, keep):
+    return np.asarray(dg.crb_sd(model.to_vector(sim.truth["mag"]), sim.mag[keep], FIELD, POS_SD))
+
+
+def test_robust_fit_rejects_displaced_positions_and_lists_them():
+    sim, y = _displaced()
+    plain = _quiet(jaxcal.calibrate, y, FIELD)
+    rob = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
+    keep = np.setdiff1d(np.arange(21), [3, 9, 15])
+    truth = np.asarray(model.to_vector(sim.truth["mag"]))
+    crb = _crb(sim, keep)
+    err = lambda c: np.abs(np.asarray(model.to_vector(c.params)) - truth) / crb
+    assert err(plain).max() > 3 and err(rob).max() <= 3
+    assert sorted(o["position"] for o in rob.diagnostics["outliers"]) == [3, 9, 15]
+    assert all("noise sd" in o["reason"] for o in rob.diagnostics["outliers"])
+    assert "motion within a position" in rob.diagnostics["outlier_note"]
+    assert any("outlier position" in w for w in rob.diagnostics["warnings"])
+
+
+def test_huber_is_also_available_and_better_than_plain():
+    sim, y = _displaced()
+    truth = np.asarray(model.to_vector(sim.truth["mag"]))
+    err = lambda c: np.abs(np.asarray(model.to_vector(c.params)) - truth).max()
+    assert err(_quiet(jaxcal.calibrate, y, FIELD, robust="huber")) < err(_quiet(jaxcal.calibrate, y, FIELD))
+
+
+def test_on_clean_data_the_robust_fit_is_the_plain_fit():
+    for seed in (1, 2, 3):
+        y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=seed).mag
+        a = _quiet(jaxcal.calibrate, y, FIELD)
+        b = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
+        assert model.to_dict(a.params) == model.to_dict(b.params)  # bit for bit
+        assert b.diagnostics["outliers"] == []
+
+
+def test_robust_settings_are_checked():
+    with pytest.raises(InputError, match="robust must be"):
+        jaxcal.calibrate(simulator.simulate(sensor="mag").mag, FIELD, robust="tukey")
+    with pytest.raises(InputError, match="inner"):
+        jaxcal.calibrate(simulator.simulate(sensor="mag").mag, FIELD, method="thinshell", robust="huber")
+    for bad in (dict(loss="l1"), dict(k=0.0), dict(rounds=0), dict(max_outliers=-1)):
+        with pytest.raises(ValueError):
+            engines.Robust(**bad)
+
+
+def test_batch_takes_the_robust_engine_and_equals_calibrate():
+    from jaxcal.apps.batch import calibrate_batch
+
+    _, y = _displaced()
+    r = calibrate_batch([y, y], FIELD, method=engines.Robust())
+    single = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
+    v = np.asarray(model.to_vector(single.params))
+    assert np.abs((r.vector[0] - v) / np.r_[np.ones(6), np.full(3, FIELD)]).max() <= 1e-9
+
+
+def test_cli_robust_prints_the_outliers(write_columns, run_cli, tmp_path):
+    _, y = _displaced()
+    path = write_columns("desk.csv", {"mag_x": y[:, 0], "mag_y": y[:, 1], "mag_z": y[:, 2]})
+    out = tmp_path / "r.json"
+    code, stdout, _ = run_cli("calibrate", path, "--reference", str(FIELD), "--robust", "cauchy", "--json", out)
+    assert code == 0 and "robust cauchy" in stdout and stdout.count("outlier: position") == 3
+    rec = json.loads(out.read_text())
+    assert [o["position"] for o in rec["diagnostics"]["outliers"]] == [3, 9, 15]
