@@ -3,6 +3,7 @@ truth, mounting and run detection, refusals, the JSON and the command line."""
 
 import json
 import math
+import os
 import warnings
 
 import jax.numpy as jnp
@@ -441,7 +442,26 @@ def test_dip_fixed_and_given_an_igrf_prior(session, write_columns, run_cli, tmp_
 
 
 @pytest.mark.statistical  # long rather than statistical: compiles the vmapped fit
-def test_batch_equals_the_single_unit_fits(session, fit):
+def test_batch_equals_the_single_unit_fits():
+    """Run in a fresh process: XLA's compiler crashed (SIGSEGV) compiling the vmapped fit late
+    in a full-suite process, after hundreds of other programs; alone it compiles and passes."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import HANG_GUARD_S
+
+    env = {**os.environ, "JAXCAL_ISOLATED_TEST": "1"}
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "statistical",
+                           f"{__file__}::test_batch_equals_the_single_unit_fits_isolated"], env=env,
+                          cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True,
+                          text=True, timeout=HANG_GUARD_S)
+    assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
+
+
+@pytest.mark.statistical
+@pytest.mark.skipif(not os.environ.get("JAXCAL_ISOLATED_TEST"), reason="run in its own process by the test above")
+def test_batch_equals_the_single_unit_fits_isolated(session, fit):
     from jaxcal.apps.compass_batch import BATCH_COLUMNS, fit_compass_batch
 
     other = simulate(seed=4)

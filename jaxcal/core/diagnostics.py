@@ -194,7 +194,9 @@ def identifiability(vector, y, reference, noise_sd, mask=None, problem=None, rad
     if radius is None:
         radius = pb.sphere_fit(y, ok)[1]
     est = noise_sd_estimate(vector, y, reference, ok)
-    noise = jnp.maximum(jnp.where(jnp.isnan(noise_sd), est, noise_sd), NOISE_FLOOR * radius)
+    noise = jnp.where(jnp.isnan(noise_sd), est, noise_sd)
+    # No residual degrees of freedom (nine positions): no estimate; the geometry alone decides.
+    noise = jnp.maximum(jnp.where(jnp.isfinite(noise), noise, 0.0), NOISE_FLOOR * radius)
     rel = crb_sd(vector, y, reference, noise, ok, problem) / plausible_range(vector, radius)
     return jnp.where(jnp.isfinite(rel), rel, jnp.inf)
 
