@@ -29,6 +29,25 @@ jax.config.update("jax_enable_x64", True)
 os.environ.setdefault("JAXCAL_CACHE_DIR", "off")
 
 
+def _raise_stack_limit(target=1 << 30):
+    """XLA's CPU compiler segfaulted (SIGSEGV in backend_compile_and_load) compiling deeply
+    nested solver loops (the robust engine, the compass batch, a vmapped optimistix solver)
+    in a suite run; deep recursion on the main thread's 8 MiB stack is the suspect, so the
+    soft limit is raised (Linux grows the main stack against the current limit)."""
+    try:
+        import resource
+
+        soft, hard = resource.getrlimit(resource.RLIMIT_STACK)
+        want = target if hard == resource.RLIM_INFINITY else min(target, hard)
+        if soft != resource.RLIM_INFINITY and soft < want:
+            resource.setrlimit(resource.RLIMIT_STACK, (want, hard))
+    except (ImportError, ValueError, OSError):
+        pass
+
+
+_raise_stack_limit()
+
+
 @pytest.fixture
 def write_text(tmp_path):
     def write(name: str, text: str):

@@ -67,8 +67,17 @@ def displaced(mag):
     return y
 
 
+def _least_squares(y, reference):
+    """The LM least-squares point, unrefused: `calibrate` now refuses a cap (issue 14's
+    identifiability check); the posterior's own refusal of it is what these tests check."""
+    from jaxcal.apps.calibration import fit_checked
+    from jaxcal.core.engines import LM
+
+    return fit_checked(np.asarray(y, dtype=float), float(reference), LM(), warn=False, refuse=False)
+
+
 def test_cap_is_refused_with_the_cause(cap):
-    cal = jaxcal.calibrate(cap.acc, 1000.0, warn=False)
+    cal = _least_squares(cap.acc, 1000.0)
     v = np.asarray(model.to_vector(cal.params))
     with pytest.warns(RuntimeWarning, match="no converged mode"):
         lap = laplace(cap.acc, 1000.0, v)
@@ -88,7 +97,7 @@ def test_cap_with_a_mode_is_flagged_not_gaussian():
     flagged so (the approximation's own check at its interval ends)."""
     c = _cap_acc(100)
     with pytest.warns(RuntimeWarning, match="not Gaussian"):
-        lap = laplace(c.acc, 1000.0, model.to_vector(jaxcal.calibrate(c.acc, 1000.0, warn=False).params))
+        lap = laplace(c.acc, 1000.0, model.to_vector(_least_squares(c.acc, 1000.0).params))
     assert bool(lap.ok) and bool(lap.flagged)
     assert np.max(np.abs(np.log(np.asarray(lap.gauss_ratio)))) > 1.0
     b = laplace_batch(c.acc[None], 1000.0)
@@ -183,7 +192,7 @@ def test_noise_against_the_datasheet(mag, displaced):
 def test_start_outside_the_prior_names_the_parameter(cap):
     from jaxcal.apps.posterior import run_sampler
 
-    v = np.array(model.to_vector(jaxcal.calibrate(cap.acc, 1000.0, warn=False).params))
+    v = np.array(model.to_vector(_least_squares(cap.acc, 1000.0).params))
     v[5] = 0.153  # sf_z below the flat prior's 0.2
     lap = laplace(cap.acc, 1000.0, v, warn=False)
     assert not bool(lap.ok)
@@ -195,7 +204,7 @@ def test_start_outside_the_prior_names_the_parameter(cap):
 
 def test_cap_with_the_datasheet_prior_has_a_mode(cap):
     """The data-sheet prior makes the cap's posterior proper: the mode converges, near the truth."""
-    v = model.to_vector(jaxcal.calibrate(cap.acc, 1000.0, warn=False).params)
+    v = model.to_vector(_least_squares(cap.acc, 1000.0).params)
     lap = laplace(cap.acc, 1000.0, v, prior=Prior.datasheet("acc", 1000.0), warn=False)
     assert bool(lap.ok), lap.reason
     truth = np.asarray(model.to_vector(cap.truth["acc"]))

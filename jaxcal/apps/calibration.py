@@ -206,7 +206,7 @@ def _resolve_prior(prior, sensor, reference):
 
 
 def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, intervals=(None, None),
-                warn: bool = True, prior=None) -> Calibration:
+                warn: bool = True, prior=None, refuse: bool = True) -> Calibration:
     """`calibrate` on input already checked by the caller (`checks.check_inputs`, a float
     reference, `checks.check_noise_sd`): the posterior calls this, so that one call checks once.
     Refuses (`InputError`) data that do not determine the parameters (`checks.check_identifiable`)
@@ -231,7 +231,7 @@ def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, interv
         if wrong:
             raise InputError(f"even with the {prior_name} prior the fit ends at {'; '.join(wrong)}: no calibration "
                              f"from these data. {checks._motion_hint(ident['not_determined'] or ['sf_z']).capitalize()}")
-    else:
+    elif refuse:  # (the posterior refuses by its own density's mode, with its own cause: issue 18)
         checks.check_identifiable(ident, v, centre, radius)
     reason = engine.reason(out.status)
     converged = st.name(out.status) == "converged"

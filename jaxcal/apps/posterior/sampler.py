@@ -330,7 +330,7 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
     if samples_per_position is not None and not (isinstance(samples_per_position, (int, np.integer))
                                                  and samples_per_position >= 1):
         raise ValueError(f"samples_per_position must be a positive integer, got {samples_per_position!r}")
-    cal = fit_checked(y, reference, fit_engine, noise_sd=noise_sd, warn=False)
+    cal = fit_checked(y, reference, fit_engine, noise_sd=noise_sd, warn=False, refuse=False)
     # Data-sheet figures are in mg / mG: compare only data in those units (or unlabelled).
     ds_sensor = sensor if units in (None, "mg", "mG") else None
     lap = laplace_checked(y, reference, model.to_vector(cal.params), noise_sd=noise_sd, prior=prior,
@@ -339,6 +339,8 @@ def posterior(positions, reference, *, method: str = "mcmc", noise_sd: float | N
         raise InputError(lap.reason)
     if warn:
         for note in cal.diagnostics["warnings"]:
+            if " outlier position(s): " in note:
+                continue  # the posterior's own outlier test (lap.flags) speaks for it
             if not cal.converged and note.endswith(cal.reason):
                 note = (f"the least-squares fit ({fit_engine.label}) did not converge ({cal.reason}); the "
                         f"posterior's mode was found from the {STARTS[int(lap.start)]} start")
