@@ -66,8 +66,8 @@ def test_ctrl_c_ends_with_a_valid_file_and_a_summary(tmp_path):
                                  "--out", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                 env={**os.environ, "JAXCAL_CACHE_DIR": "off"})
         try:
-            deadline = time.monotonic() + 60
-            while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 20000):
+            # Wait for the event (rows written, or the recorder gone), not for a time.
+            while proc.poll() is None and (not out.exists() or out.stat().st_size < 20000):
                 time.sleep(0.05)
             proc.send_signal(signal.SIGINT)
             stdout, stderr = proc.communicate(timeout=30)

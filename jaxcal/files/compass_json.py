@@ -30,7 +30,7 @@ from ..core import compass as cm
 from ..core import compass_problem as cp
 from ..core import model
 from ..errors import InputError
-from .io import CALIBRATION_FORMAT, CALIBRATION_KEYS, _finite_or_none
+from .io import CALIBRATION_FORMAT, CALIBRATION_KEYS, _finite_or_none, read_json
 
 COMPASS_FORMAT = "jaxcal.compass"
 COMPASS_VERSION = 1
@@ -88,13 +88,7 @@ def _matrix(path, rec, key):
 def load_compass(path) -> dict:
     """Load a compass JSON and check its format, version and every contract key."""
     path = os.fspath(path)
-    try:
-        with open(path) as f:
-            rec = json.load(f)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except json.JSONDecodeError as e:
-        raise InputError(f"{path}: not valid JSON ({e})") from None
+    rec = read_json(path)
     if not isinstance(rec, dict):
         raise InputError(f"{path}: expected a JSON object")
     if rec.get("format") != COMPASS_FORMAT:
