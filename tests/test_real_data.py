@@ -253,7 +253,9 @@ def test_batch_flags_not_identifiable_last_and_withholds_the_fit():
 def test_posterior_refuses_what_calibrate_refuses():
     from jaxcal.apps.posterior import posterior
 
-    with pytest.raises(InputError, match="do not determine"):
+    # Refused either way: by the identifiability check at a converged mode, or (depending on
+    # the machine's floating point) because no mode converges; both messages say why.
+    with pytest.raises(InputError, match="do(es)? not determine"):
         posterior(near_vertical().mag, FIELD, method="laplace")
 
 
