@@ -6,7 +6,10 @@ error models are the truth), each position the mean of 100 samples:
 * `adis16405_mag.csv`     — 21 magnetometer positions, the paper's protocol (3 × 7);
 * `adis16405_acc.csv`     — 36 accelerometer positions, the paper's protocol (3 × 12);
 * `adis16405_heading.csv` — both sensors at the 64 heading-sweep attitudes (pitch/roll
-  0/0, 0/20, 20/0, 20/20°, yaw in 22.5° steps), with the true yaw/pitch/roll.
+  0/0, 0/20, 20/0, 20/20°, yaw in 22.5° steps), with the true yaw/pitch/roll;
+* `adis16405_compass.csv` — both sensors at 36 random attitudes and two pointer runs of 8
+  (the `compass` protocol, a `run` column), with the heading session's magnetometer triad
+  rotation: the same unit, calibrated as one compass (`jaxcal compass`) for Table II.
 
 Unmodelled errors, sized so that the norm RMSE before/after calibration and the heading
 RMSE resemble the paper's Table I and II (see data/README.md for how they were sized):
@@ -48,7 +51,10 @@ SESSIONS = {
     "adis16405_mag.csv": dict(sensor="mag", protocol="paper"),
     "adis16405_acc.csv": dict(sensor="acc", protocol="paper"),
     "adis16405_heading.csv": dict(sensor="both", protocol="heading-sweep"),
+    "adis16405_compass.csv": dict(sensor="both", protocol="compass"),
 }
+#: The session whose magnetometer triad rotation the compass session shares (one unit).
+SAME_UNIT = {"adis16405_compass.csv": "adis16405_heading.csv"}
 #: Chosen with `--scan 20`: of the bases 1..20, the one whose twelve demo numbers (Table I
 #: RMSE before/after of both sensors, Table II without/with at four tilts) lie closest to
 #: their mean over the 20 bases, in units of their spread: a typical draw, not the luckiest.
@@ -64,15 +70,17 @@ def make(base_seed: int = None) -> dict[str, str]:
     from jaxcal.sim.simulator import Field, simulate
 
     field = Field()  # 481.25 mG (the paper's IGRF-11 value), inclination 66°, declination 3° E
-    files, sessions = {}, {}
+    files, sessions, triad = {}, {}, {}
     for k, (name, kw) in enumerate(SESSIONS.items()):
         kw = {**kw, "seed": base_seed + k}
+        same = {"triad_rotation_vector_deg": rotation_vector_deg(triad[SAME_UNIT[name]])} if name in SAME_UNIT else {}
         sim = simulate(preset=PRESET, samples=SAMPLES, nonlinearity=NONLINEARITY,
-                       triad_rotation_deg=TRIAD_ROTATION_DEG, noise_sd=NOISE_SD, field=field, **kw)
+                       triad_rotation_deg=TRIAD_ROTATION_DEG, noise_sd=NOISE_SD, field=field, **kw, **same)
+        triad[name] = sim.triad_rotation
         buf = io.StringIO()
         write_csv(buf, sim.columns())
         files[name] = buf.getvalue()
-        sessions[name] = {**kw, "positions": int(sim.position.max()) + 1}
+        sessions[name] = {**kw, **same, "positions": int(sim.position.max()) + 1}
         truth = {s: model.to_dict(p) for s, p in sim.truth.items()}
     meta = {
         "format": "jaxcal.demo-data", "version": 1,
@@ -89,6 +97,16 @@ def make(base_seed: int = None) -> dict[str, str]:
     }
     files[META] = json.dumps(meta, indent=2) + "\n"
     return files
+
+
+def rotation_vector_deg(R) -> list[float]:
+    """The rotation vector (degrees) of a rotation matrix (angles well below 180°)."""
+    R = np.asarray(R, dtype=float)
+    angle = np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    if angle < 1e-12:
+        return [0.0, 0.0, 0.0]
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2.0 * np.sin(angle))
+    return (np.degrees(angle) * axis).tolist()
 
 
 def demo_numbers(files: dict[str, str]) -> list[float]:

@@ -50,6 +50,22 @@ def test_console_demo_prints_tables_and_writes_figures(run_console, tmp_path):
 
 # --- the numbers ----------------------------------------------------------------------
 
+def test_compass_line_recovers_the_triad_rotation_and_reports_it(result):
+    """Table II's compass column: the paired session fitted as one compass. Its rotation
+    between the triads is the simulated one within 4 sd, the heading it gives beats the
+    uncalibrated one at every tilt, and the JSON carries both."""
+    c = result.heading.compass
+    assert c is not None and c.converged and c.n_positions == 52
+    assert np.all(np.abs(c.mag_to_acc_deg - c.mag_to_acc_truth_deg) < 4 * c.mag_to_acc_sd_deg)
+    assert np.linalg.norm(c.mag_to_acc_truth_deg) == pytest.approx(0.2, rel=1e-6)  # the session's 0.2 deg
+    for t in TILTS:
+        assert c.rmse[t] < result.heading.rmse_before[t], t
+    t2 = result.to_json()["table2"]
+    assert set(t2["rmse_with_compass"]) == {"0/0", "0/20", "20/0", "20/20"}
+    assert t2["compass"]["heading_sd_rms_deg"] == pytest.approx(c.heading_sd_rms) and 0 < c.heading_sd_rms < 0.5
+    assert "with compass" in demo.table2(result)
+
+
 def test_calibrated_heading_beats_uncalibrated_at_every_tilt(result):
     h = result.heading
     assert h.tilts == TILTS

@@ -33,8 +33,9 @@ from ..errors import InputError
 MAG_FILE = "adis16405_mag.csv"
 ACC_FILE = "adis16405_acc.csv"
 HEADING_FILE = "adis16405_heading.csv"
+COMPASS_FILE = "adis16405_compass.csv"
 META_FILE = "adis16405_session.json"
-DATA_FILES = (MAG_FILE, ACC_FILE, HEADING_FILE, META_FILE)
+DATA_FILES = (MAG_FILE, ACC_FILE, HEADING_FILE, COMPASS_FILE, META_FILE)
 
 #: The calibrations the demo runs: (method, label).
 METHODS = (("thinshell", "Thin-Shell"), ("lm", "LM"))
@@ -114,6 +115,23 @@ class HeadingResult:
     error_after: dict
     rmse_before: dict
     rmse_after: dict
+    compass: "CompassResult | None" = None
+
+
+@dataclasses.dataclass(frozen=True)
+class CompassResult:
+    """The unit calibrated as one compass (`jaxcal.apps.compass.fit_compass`) on the paired
+    session, and the heading sweep's error with it. Angles in degrees."""
+
+    path: str
+    n_positions: int
+    converged: bool
+    mag_to_acc_deg: np.ndarray
+    mag_to_acc_sd_deg: np.ndarray
+    mag_to_acc_truth_deg: np.ndarray
+    heading_sd_rms: float
+    error: np.ndarray
+    rmse: dict
 
 
 @dataclasses.dataclass(frozen=True)
@@ -148,6 +166,13 @@ class DemoResult:
                 "file": h.path, "declination_deg": h.declination_deg,
                 "rmse_without": {key(t): h.rmse_before[t] for t in h.tilts},
                 "rmse_with": {m: {key(t): v[t] for t in h.tilts} for m, v in h.rmse_after.items()},
+                "rmse_with_compass": None if h.compass is None else {key(t): h.compass.rmse[t] for t in h.tilts},
+                "compass": None if h.compass is None else {
+                    "file": h.compass.path, "n_positions": h.compass.n_positions, "converged": h.compass.converged,
+                    "mag_to_acc_rotation_deg": h.compass.mag_to_acc_deg.tolist(),
+                    "mag_to_acc_rotation_sd_deg": h.compass.mag_to_acc_sd_deg.tolist(),
+                    "mag_to_acc_rotation_truth_deg": h.compass.mag_to_acc_truth_deg.tolist(),
+                    "heading_sd_rms_deg": h.compass.heading_sd_rms},
                 "paper": {key(t): {"without": w, "with": c} for t, (w, c) in PAPER_TABLE2.items()},
             },
         }
@@ -186,7 +211,8 @@ def _calibrate_sensor(sensor, reference, data_dir, methods) -> SensorResult:
     return SensorResult(sensor, _UNITS[sensor], float(reference), str(path), pos.xyz, cals, before, after)
 
 
-def _heading(mag: SensorResult, acc: SensorResult, declination_deg, data_dir, methods) -> HeadingResult:
+def _heading(mag: SensorResult, acc: SensorResult, declination_deg, data_dir, methods,
+             compass_meta=None) -> HeadingResult:
     from ..core import model
     from ..apps.heading import attitude
     from ..files.io import read_pairs, read_table
@@ -211,14 +237,44 @@ def _heading(mag: SensorResult, acc: SensorResult, declination_deg, data_dir, me
                           np.asarray(model.apply(mag.calibrations[meth].params, m)))
              for meth, _ in methods}
     rmse = lambda e: {t: _rms(e[g]) for t, g in groups.items()}
+    compass = None
+    if compass_meta is not None:
+        fit, cpath = _fit_compass(compass_meta, data_dir)
+        _, _, psi = fit.attitude(a, m, declination_deg=declination_deg)
+        e = _wrap180(psi - yaw)
+        rec = fit.to_json()["mag_to_acc"]
+        # The simulator rotates the magnetometer triad by R; the compass model's mag-to-acc
+        # rotation undoes it: its truth is the opposite rotation vector.
+        truth = -np.asarray(compass_meta.get("triad_rotation_vector_deg", [np.nan] * 3), dtype=float)
+        compass = CompassResult(str(cpath), fit.n_positions, bool(fit.converged), np.asarray(rec["rotation_deg"]),
+                                np.asarray(rec["sd_deg"]), truth, float(fit.heading_sd_rms), e, rmse(e))
     return HeadingResult(str(path), yaw, pitch, roll, tilts, float(declination_deg), before, after,
-                         rmse(before), {meth: rmse(e) for meth, e in after.items()})
+                         rmse(before), {meth: rmse(e) for meth, e in after.items()}, compass)
+
+
+def _fit_compass(meta: dict, data_dir):
+    """The compass fit of the paired session (both sensors at the same attitudes, pointer runs)."""
+    import warnings
+
+    from ..apps.compass import fit_compass
+    from ..files.io import read_pairs, read_table
+
+    path = data_file(COMPASS_FILE, data_dir)
+    a, m, _, _ = read_pairs(path)
+    table = read_table(path)
+    run = table.numeric(["run"])[:, 0] if "run" in table.header else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the demo reports convergence itself
+        fit = fit_compass(a, m, gravity=meta["reference"]["acc"], field=meta["reference"]["mag"], run=run)
+    return fit, path
 
 
 def reproduce(data_dir=None, *, methods=METHODS) -> DemoResult:
     """Calibrate the bundled MAG (21 positions) and ACC (36) sessions with Thin-Shell and LM
     against the sessions' reference magnitudes, and compute the heading error of the
-    64-position sweep without and with the calibrations.
+    64-position sweep without and with the calibrations — and, where the data hold the
+    paired session (`adis16405_compass.csv`), with the unit calibrated as one compass
+    (both SEMs and the rotation between the triads, `jaxcal compass`).
 
     **Arguments:**
     - `data_dir`: a directory with the files of `data/` (default: the bundled ones).
@@ -230,7 +286,9 @@ def reproduce(data_dir=None, *, methods=METHODS) -> DemoResult:
     methods = tuple(methods)
     mag = _calibrate_sensor("mag", meta["reference"]["mag"], data_dir, methods)
     acc = _calibrate_sensor("acc", meta["reference"]["acc"], data_dir, methods)
-    heading = _heading(mag, acc, meta["field"]["declination_deg"], data_dir, methods)
+    session = meta.get("sessions", {}).get(COMPASS_FILE)
+    compass_meta = None if session is None else {**session, "reference": meta["reference"]}
+    heading = _heading(mag, acc, meta["field"]["declination_deg"], data_dir, methods, compass_meta)
     return DemoResult(mag, acc, heading, meta, methods, time.perf_counter() - t0)
 
 
@@ -300,7 +358,7 @@ def table2(result: DemoResult) -> str:
     """Table II: heading RMSE at the four tilts, without and with calibration, beside the paper."""
     h = result.heading
     methods = result.methods
-    labels = [f"with {lab}" for _, lab in methods]
+    labels = [f"with {lab}" for _, lab in methods] + (["with compass"] if h.compass else [])
     head = (f"{'pitch':>6}{'roll':>6}{'without':>10}" + "".join(f"{x:>16}" for x in labels)
             + f"  |{'paper without':>15}{'paper with':>12}")
     n = {t: int(sum(1 for p, r in zip(np.round(h.pitch_deg), np.round(h.roll_deg)) if (p, r) == t)) for t in h.tilts}
@@ -313,8 +371,20 @@ def table2(result: DemoResult) -> str:
         paper = PAPER_TABLE2.get(t)
         row = f"{t[0]:>6g}{t[1]:>6g}{h.rmse_before[t]:>10.3f}" + "".join(
             f"{h.rmse_after[m][t]:>16.3f}" for m, _ in methods)
+        row += f"{h.compass.rmse[t]:>16.3f}" if h.compass else ""
         row += f"  |{paper[0]:>15.3f}{paper[1]:>12.3f}" if paper else "  |"
         lines.append(row + ("" if n[t] == 16 else f"   ({n[t]} azimuths)"))
+    if h.compass:
+        c = h.compass
+        vec = lambda v: "[" + ", ".join(f"{x:+.3f}" for x in v) + "]"
+        lines += [
+            f"with compass: both sensors and the rotation between their triads fitted as one compass on the paired",
+            f"session ({c.n_positions} positions, {pathlib.Path(c.path).name}{'' if c.converged else '; NOT CONVERGED'}): "
+            f"mag-to-acc rotation {vec(c.mag_to_acc_deg)} deg",
+            f"(sd {vec(c.mag_to_acc_sd_deg)}; truth {vec(c.mag_to_acc_truth_deg)}), predicted heading sd "
+            f"{c.heading_sd_rms:.3f} deg rms over attitudes (the calibration's share: the sweep's own position errors",
+            "come on top). A 0.2 deg rotation is about what 52 such positions resolve; see docs/compass.md for larger ones.",
+        ]
     return "\n".join(lines)
 
 
