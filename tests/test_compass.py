@@ -108,6 +108,22 @@ def test_attitude_of_the_models_own_readings_is_the_attitude(session):
     np.testing.assert_allclose(np.degrees(np.asarray(cm.dip_residuals(truth, acc, mag))), 0, atol=1e-9)
 
 
+def test_heading_sensitivity_does_not_vanish_at_north():
+    # A heading a rounding error below 0 folds to 0.0; its derivative must stay that of the
+    # heading (the bug behind the batch's heading-sd grid differing from the single fit's at
+    # grid points of heading 0: which side of 0 the rounding fell on differed between them).
+    import jax
+
+    from jaxcal.core import tilt
+
+    for x in (-1e-15, 0.0, 1e-15, 359.999):
+        assert float(jax.grad(tilt._wrap360)(x)) == 1.0
+    assert float(tilt._wrap360(-1e-15)) == 0.0
+    acc = jnp.array([0.0, 0.0, -1.0])
+    head = lambda e: tilt.attitude_vector(acc, jnp.array([1.0, e, 0.5]))[2]
+    assert float(jax.grad(head)(-1e-17)) == pytest.approx(float(jax.grad(head)(1e-17)))
+
+
 def test_the_simulator_is_the_model(session):
     # The simulator's readings, corrected with the true compass, give the true attitude.
     truth = truth_of(session)
@@ -442,8 +458,6 @@ def test_dip_fixed_and_given_an_igrf_prior(session, write_columns, run_cli, tmp_
 
 
 @pytest.mark.statistical  # long rather than statistical: compiles the vmapped fit
-@pytest.mark.xfail(reason="known bug, open in issue 15: the batch's heading-sd grid differs from the single fit's at "
-                          "2 of 144 grid points (0 where the single fit has 0.037 deg, and the reverse)", strict=False)
 def test_batch_equals_the_single_unit_fits():
     """Run in a fresh process: XLA's compiler crashed (SIGSEGV) compiling the vmapped fit late
     in a full-suite process, after hundreds of other programs; alone it compiles and passes."""

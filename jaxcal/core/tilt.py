@@ -24,8 +24,11 @@ _EPS = 1e-9
 
 def _wrap360(deg):
     # jnp.mod(-1e-15, 360.0) rounds to 360.0: fold that back so headings stay in [0, 360).
+    # The fold subtracts 360 rather than substituting a constant 0: the value is the same
+    # (0.0 exactly) but the derivative stays 1, so a heading's sensitivities (the predicted
+    # heading sd) do not vanish where the heading is a rounding error below 0.
     w = jnp.mod(deg, 360.0)
-    return jnp.where(w >= 360.0, 0.0, w)
+    return jnp.where(w >= 360.0, w - 360.0, w)
 
 
 def attitude_vector(acc_b, mag_b, declination_deg=0.0):
