@@ -18,7 +18,13 @@ parameter, or the fit is implausible; not written as a calibration). --json-dir 
 unit (DIR/<unit>.json, with `unit` and `flags` added).
 
 Exit code 0 when every unit passed, 1 when some were flagged (the CSV is complete either
-way), 2 for input that cannot be read at all or bad options."""
+way), 2 for input that cannot be read at all or bad options (with --compass too: also for
+units the batch cannot fit together, e.g. different numbers of positions or run structure).
+
+"""
+from .batch_compass import DESCRIPTION as _COMPASS_DESCRIPTION  # noqa: E402
+
+DESCRIPTION += _COMPASS_DESCRIPTION
 
 
 def add_arguments(p):
@@ -31,8 +37,9 @@ def add_arguments(p):
     p.formatter_class = argparse.RawDescriptionHelpFormatter  # keep the column list on its lines
     p.add_argument("input", metavar="INPUT", help="CSV with a unit column, a directory of per-unit CSVs, or an NPZ file")
     p.add_argument("--sensor", choices=("acc", "mag"), help="which columns (or NPZ array) to use")
-    p.add_argument("--reference", required=True, metavar="VALUE",
-                   help="the known magnitude |y| in the data's units (e.g. 1000 for mg), or igrf (see --lat ...)")
+    p.add_argument("--reference", metavar="VALUE",
+                   help="the known magnitude |y| in the data's units (e.g. 1000 for mg), or igrf (see --lat ...); "
+                        "required unless --compass")
     p.add_argument("--method", default="lm", choices=list(ENGINES))
     p.add_argument("--thinshell-mode", default="default", choices=("default", "faithful"))
     p.add_argument("--out", required=True, metavar="results.csv", help="the results CSV (one row per unit)")
@@ -42,9 +49,9 @@ def add_arguments(p):
     q = p.add_argument_group("QA thresholds (a unit beyond one is flagged)")
     q.add_argument("--max-rmse", type=float, metavar="X", help="RMSE after calibration, data units")
     q.add_argument("--max-sigma", type=float, metavar="X", help="sigma after calibration, data units squared")
-    q.add_argument("--max-condition", type=float, default=CONDITION_LIMIT, metavar="X",
+    q.add_argument("--max-condition", type=float, default=None, metavar="X",
                    help=f"Jacobian condition number (default {CONDITION_LIMIT:g})")
-    q.add_argument("--min-per-quadrant", type=int, default=MIN_PER_QUADRANT, metavar="N",
+    q.add_argument("--min-per-quadrant", type=int, default=None, metavar="N",
                    help=f"positions per quadrant per axis (default {MIN_PER_QUADRANT}, the paper's rule; 0: no check)")
     q.add_argument("--max-angle-deg", type=float, metavar="DEG", help="|non-orthogonality angle|")
     q.add_argument("--max-sf-deviation", type=float, metavar="X", help="|scale factor - 1|")
@@ -65,6 +72,9 @@ def add_arguments(p):
     add_place_arguments(p, "reference (--reference igrf)")
     p.add_argument("--field-units", choices=UNIT_CHOICES, default=None,
                    help="units of an x,y,z file's readings for --reference igrf (mag_* columns are mG)")
+    from . import batch_compass
+
+    batch_compass.add_arguments(p)
 
 
 def _check_options(args):
@@ -123,8 +133,16 @@ def run(args):
     from ..files.io import save_json, write_csv
     from .calibrate import engine_from_args, parse_reference
 
+    from . import batch_compass
+    from ..core.diagnostics import CONDITION_LIMIT, MIN_PER_QUADRANT
+
     use_cpu_cores()  # one CPU device per core, before JAX's first computation (see jaxcal.apps.batch)
+    batch_compass.check_options(args)
     _check_options(args)
+    if args.compass:
+        return batch_compass.run(args)
+    args.max_condition = CONDITION_LIMIT if args.max_condition is None else args.max_condition
+    args.min_per_quadrant = MIN_PER_QUADRANT if args.min_per_quadrant is None else args.min_per_quadrant
     inp = read_batch(args.input, args.sensor, drop_invalid=args.drop_invalid)
     if inp.dropped:
         print(f"jaxcal batch: skipped {inp.dropped} invalid row(s)", file=sys.stderr)

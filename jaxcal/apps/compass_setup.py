@@ -12,6 +12,7 @@ import math
 import numpy as np
 
 from ..errors import InputError
+from ..files.io import run_labels as run_labels  # the run column's labels (a file convention)
 
 #: A mapping fits when the dip seen at each position spreads by less than this (degrees)
 #: before the small rotation is fitted (a 1° triad rotation spreads it by ≲ 1.5°).
@@ -100,33 +101,6 @@ def check_mounting(acc_p, mag_p, P) -> dict:
         f"the given mounting {axes_text(P)} does not make the dip constant (spread {spread:.2g} deg) but "
         f"{found['axes']} does ({found['spread_deg']:.2g} deg): the magnetometer is mounted differently; pass "
         "--mag-axes auto, or --mag-axes with that mapping applied")
-
-
-def run_labels(values) -> np.ndarray:
-    """Run indices 0..k−1 (−1: not in a run) from a `run` column: empty, NaN or negative
-    cells are rows outside any run; other values name runs in order of first appearance."""
-    vals = np.asarray(values, dtype=object)
-    out = np.full(len(vals), -1, dtype=int)
-    names = {}
-    for i, v in enumerate(vals):
-        s = str(v).strip()
-        if s == "" or s.lower() in ("nan", "none", "-"):
-            continue
-        try:
-            if float(s) < 0:
-                continue
-        except ValueError:
-            pass
-        out[i] = names.setdefault(s if not _is_number(s) else str(float(s)), len(names))
-    return out
-
-
-def _is_number(s):
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
 
 
 def _direction(pitch_deg, heading_deg):

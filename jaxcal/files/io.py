@@ -369,3 +369,30 @@ def check_calibration(rec, path: str) -> dict:
     if bad:
         raise InputError(f"{path}: params {', '.join(bad)} must be finite numbers")
     return rec
+
+
+def run_labels(values) -> np.ndarray:
+    """Run indices 0..k−1 (−1: not in a run) from a `run` column: empty, NaN or negative
+    cells are rows outside any run; other values name runs in order of first appearance."""
+    vals = np.asarray(values, dtype=object)
+    out = np.full(len(vals), -1, dtype=int)
+    names = {}
+    for i, v in enumerate(vals):
+        s = str(v).strip()
+        if s == "" or s.lower() in ("nan", "none", "-"):
+            continue
+        try:
+            if float(s) < 0:
+                continue
+        except ValueError:
+            pass
+        out[i] = names.setdefault(s if not _is_number(s) else str(float(s)), len(names))
+    return out
+
+
+def _is_number(s):
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
