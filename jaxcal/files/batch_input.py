@@ -167,8 +167,7 @@ def _table_units(table, sensor, drop_invalid, default_name, compass=None):
         p_vals, p_idx = np.unique(pos, return_inverse=True)
         row_keys = u_idx * len(p_vals) + p_idx.reshape(-1)
         keys, values, _ = group_mean(row_keys, values)
-        if aux.shape[1]:
-            aux = _first_of_groups(table.path, row_keys, aux)
+        aux = _first_of_groups(table.path, row_keys, aux) if aux.shape[1] else np.zeros((len(values), 0))
         u_idx = keys // len(p_vals)
     values = np.concatenate([values, aux], axis=1)
     by_unit = np.argsort(u_idx, kind="stable")
