@@ -143,8 +143,22 @@ class BatchCompass:
                       {"acc": self.per_sensor["acc"][i], "mag": self.per_sensor["mag"][i]}, False)
 
 
+def _stage_layout(layout, blocks):
+    """The smallest layout that holds `blocks`: the stages with the SEMs held solve only for
+    what is free (4 or 10 parameters, not 28), so each LM step's Jacobian pushes that many
+    tangents. The iterates are those of the full layout with the rest held (its columns
+    are zero there and its steps 0); `fit_compass` solves the full layout."""
+    return dataclasses.replace(layout, fit_sems="acc" in blocks, nonlinear="acc_cubic" in blocks and layout.nonlinear,
+                               fit_body="body" in blocks and layout.fit_body,
+                               fit_offset="offset" in blocks and layout.fit_offset,
+                               n_runs=layout.n_runs if "runs" in blocks else 0)
+
+
 def _stage(solver, max_steps, c0, runs0, layout, data, blocks, kinds):
     data = data._replace(kinds=jnp.asarray(kinds))
+    layout = _stage_layout(layout, blocks)
+    if not layout.n_runs:
+        runs0 = jnp.zeros((0, 2))
     th0 = cp.pack(c0, runs0, layout)
     W = cp.whitening(th0, c0, layout, data)
     sol = optx.least_squares(cp.residuals, solver, th0, (c0, layout, data, W, cp.free_mask(layout, blocks), th0),
@@ -208,8 +222,11 @@ def _unit(acc, mag, noise, field, azimuth, data0, layout, strategy, solver, max_
 
 @eqx.filter_jit
 def _batch(acc, mag, noise, field, azimuth, data0, layout, strategy, solver, max_steps, gravity, dip0, A, P):
-    f = lambda a, m, nz, fl, az: _unit(a, m, nz, fl, az, data0, layout, strategy, solver, max_steps, gravity, dip0, A, P)
-    return jax.vmap(f)(acc, mag, noise, field, azimuth)
+    f = lambda x: _unit(*x, data0, layout, strategy, solver, max_steps, gravity, dip0, A, P)
+    # A loop over the chunk's units (`lax.map`), not `vmap`: under vmap every unit's solver
+    # loop runs until the chunk's slowest unit stops, and XLA's CPU code for the unit-batched
+    # Jacobians (small batched matrix products) was 1.7x slower than the unbatched one.
+    return jax.lax.map(f, (acc, mag, noise, field, azimuth))
 
 
 def _per_unit(x, U, name):
