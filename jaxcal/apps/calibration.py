@@ -98,7 +98,7 @@ def _intervals_from_dict(intervals, lo, hi):
 def calibrate(positions, reference, *, method="lm", init: model.Params | None = None,
               intervals: dict | None = None, noise_sd: float | None = None, warn: bool = True,
               input_units: str | None = None, prior=None, sensor: str | None = None,
-              robust: str | None = None) -> Calibration:
+              robust: str | None = None, rows: int | None = None) -> Calibration:
     """Fit the nine-parameter SEM to static positions.
 
     **Arguments:**
@@ -124,6 +124,9 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
     - `robust`: `"huber"` or `"cauchy"`: an IRLS fit around `method`
       (`jaxcal.core.engines.Robust`) that outlier positions do not pull; on clean data it is
       the plain fit. Outliers are listed in `diagnostics["outliers"]` either way.
+    - `rows`: compile the fit for at least this many positions (padded and masked, as above
+      `EXACT_ROWS`), so that calls with different counts share one program (the
+      segmentation's multiplier search calibrates a different count per multiplier).
 
     **Returns:** a `Calibration`. Data that cannot determine the parameters raise
     `InputError` (the message says which and what motion to add); an unconverged solve is
@@ -166,7 +169,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
             lo, hi = (jnp.asarray(_intervals_scaled(x, k)) for x in (lo, hi))
     prior = _resolve_prior(prior, sensor, reference)
     cal = fit_checked(y, reference, engine, noise_sd=noise_sd, init=init_v, intervals=(lo, hi), warn=warn,
-                      prior=prior)
+                      prior=prior, rows=rows)
     return cal if input_units is None else _to_input_units(cal, k, input_units)
 
 
@@ -206,14 +209,14 @@ def _resolve_prior(prior, sensor, reference):
 
 
 def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, intervals=(None, None),
-                warn: bool = True, prior=None, refuse: bool = True) -> Calibration:
+                warn: bool = True, prior=None, refuse: bool = True, rows: int | None = None) -> Calibration:
     """`calibrate` on input already checked by the caller (`checks.check_inputs`, a float
     reference, `checks.check_noise_sd`): the posterior calls this, so that one call checks once.
     Refuses (`InputError`) data that do not determine the parameters (`checks.check_identifiable`)
     unless `prior` = (name, `Prior`) is given: then the MAP estimate (`prior_fit`)."""
     lo, hi = intervals
     out, sm, rel_before, rel_after, z = _fit(y, reference, jnp.nan if noise_sd is None else float(noise_sd), init,
-                                             lo, hi, engine)
+                                             lo, hi, engine, rows)
     v = np.asarray(out.vector)
     centre, radius = checks.sphere_fits(y)
     ident = checks.identifiability_report(rel_before, rel_after)
@@ -384,7 +387,7 @@ def _core(engine, has_init, has_intervals):
     return jax.jit(core)
 
 
-def _fit(y, reference, noise_sd, init, lo, hi, engine):
+def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None):
     """Run `_core` on the rows padded to their bucket (`bucket_rows`), through the CLI's
     export cache (`_aot`) when that is active. Returns (Solved, summary dict of numpy
     arrays, identifiability at the start, at the fit, standardised residuals), per real row."""
@@ -392,7 +395,7 @@ def _fit(y, reference, noise_sd, init, lo, hi, engine):
     extra = tuple(a for a in (init, lo, hi) if a is not None)
     y = np.asarray(y, dtype=float)
     m = len(y)
-    mb = bucket_rows(m)
+    mb = bucket_rows(m) if rows is None else bucket_rows(max(m, int(rows)))
     mask = np.zeros(mb, bool)
     mask[:m] = True
     yp = np.concatenate([y, np.repeat(y[:1], mb - m, axis=0)])  # finite stand-ins, masked out

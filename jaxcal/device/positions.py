@@ -11,7 +11,8 @@ the largest per-axis sample sd of acc and gyro, and the time span.
 raw position means (the ADIS16405's biases are small against 1 g and the Earth's field). It
 is the only part that loads JAX (imported when first counted).
 
-Stillness is defined in `jaxcal.device.stillness`.
+Stillness is defined in `jaxcal.device.stillness`; segmentation (`segment`, re-exported here)
+in `jaxcal.device.segmentation`.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 from . import adis16405 as adis
 from ..errors import InputError
 from ._files import _check_out_dir, _ctrl_c_after, _fsync
-from .stillness import Stillness, find_still_intervals, still_windows
+from .stillness import Stillness, still_windows
 
 POSITION_COLUMNS = ("position", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "gyro_x", "gyro_y",
                     "gyro_z", "temp_c", "samples", "acc_sd", "gyro_sd", "t_start", "t_end")
@@ -100,16 +101,17 @@ def _position_row(index: int, t, gyro, acc, mag, temp) -> dict:
             "t_start": float(t[0]), "t_end": float(t[-1])}
 
 
-def _format_position(row: dict) -> str:
+def _format_position(row: dict, columns=POSITION_COLUMNS) -> str:
     return ",".join(str(int(row[c])) if c in ("position", "samples") else repr(float(row[c]))
-                    for c in POSITION_COLUMNS) + "\n"
+                    for c in columns) + "\n"
 
 
-def write_positions(path, rows: list[dict]) -> None:
-    """Write a positions CSV (`POSITION_COLUMNS`)."""
+def write_positions(path, rows: list[dict], columns=POSITION_COLUMNS) -> None:
+    """Write a positions CSV (`POSITION_COLUMNS`, or the `columns` of a segmentation of a
+    recording without every sensor: `SegmentResult.columns`)."""
     with open(path, "w", newline="") as f:
-        f.write(",".join(POSITION_COLUMNS) + "\n")
-        f.writelines(_format_position(r) for r in rows)
+        f.write(",".join(columns) + "\n")
+        f.writelines(_format_position(r, columns) for r in rows)
 
 
 def _existing_positions(path, total: int, say) -> list[dict]:
@@ -299,40 +301,6 @@ def capture(bridge, out, *, protocol, samples: int = 100, resume: bool = False, 
     return res
 
 
-# --- segmentation ------------------------------------------------------------------------
+# --- segmentation: jaxcal.device.segmentation -------------------------------------------
 
-@dataclasses.dataclass
-class SegmentResult:
-    rows: list  # one dict per position (POSITION_COLUMNS)
-    rejected: list  # lengths (samples) of still intervals too short to average
-    samples: int
-
-
-def segment(path, *, window: int = 64, min_samples: int = 100, crit: Stillness = Stillness()) -> SegmentResult:
-    """Find the still intervals of a record file (see the module docstring) and average
-    each one of at least `min_samples` samples into a position."""
-    from ..files.io import read_table
-
-    if window < 2:
-        raise InputError(f"--window must be at least 2 samples, got {window}")
-    if min_samples < window:
-        raise InputError(f"--min-samples ({min_samples}) must be at least --window ({window})")
-    table = read_table(path)
-    need = [f"{s}_{a}" for s in ("gyro", "acc", "mag") for a in "xyz"]
-    missing = [c for c in need if c not in table.header]
-    if missing:
-        raise InputError(f"{table.path}: segment needs the record columns {', '.join(missing)} "
-                         f"(header: {','.join(table.header)}); record with jaxcal record")
-    v = table.numeric(need)
-    gyro, acc, mag = v[:, 0:3], v[:, 3:6], v[:, 6:9]
-    t = table.numeric(["t"])[:, 0] if table.has("t") else np.arange(len(v), dtype=float)
-    temp = table.numeric(["temp_c"])[:, 0] if table.has("temp_c") else np.full(len(v), np.nan)
-    if not np.isfinite(v).all():
-        raise InputError(f"{table.path}: has NaN or infinite gyro/acc/mag values; remove those rows")
-    rows, rejected = [], []
-    for a, b in find_still_intervals(gyro, acc, window=window, crit=crit):
-        if b - a < min_samples:
-            rejected.append(b - a)
-            continue
-        rows.append(_position_row(len(rows), t[a:b], gyro[a:b], acc[a:b], mag[a:b], temp[a:b]))
-    return SegmentResult(rows, rejected, len(v))
+from .segmentation import SegmentResult, segment  # noqa: E402,F401

@@ -1,0 +1,85 @@
+"""Adaptive segmentation against fixed and hand-tuned thresholds (issue 14, item 5).
+
+    python benchmarks/segmentation.py [--seeds 0 1 2] [--positions 24]
+
+Data: simulated 100 Hz recordings with moves and settling (`jaxcal.sim.settling.recording`:
+a damped rocking after every move, a lever arm, 1 mg / 0.15 °/s / 0.6 mG noise per sample),
+written as record CSVs — with every sensor, without the gyro, and in rounded counts.
+
+For each: the accelerometer calibration's residual cost (`apps.segmentation.residual_cost`:
+RMS of |ŷ| − 1 g per degree of freedom, as a fraction of 1 g) after segmenting with
+* the old fixed defaults (3 °/s, 30 mg),
+* the best of a grid of hand-tuned fixed thresholds (gyro 0.3–5 °/s × acc 2–30 mg),
+* the adaptive segmentation (`choose_multiplier`: noise-adaptive thresholds, trimmed,
+  the multiplier chosen by the calibration cost),
+and the ratio adaptive / best hand-tuned (the goal: <= 1.02).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import tempfile
+import time
+
+import numpy as np
+
+from jaxcal.apps.segmentation import MIN_CHOICE_POSITIONS, _cost, choose_multiplier
+from jaxcal.device import segmentation as seg
+from jaxcal.device.stillness import Stillness
+from jaxcal.sim.settling import recording, write_recording
+
+GYRO_GRID = (0.3, 0.5, 1.0, 2.0, 3.0, 5.0)
+ACC_GRID = (2.0, 3.0, 5.0, 10.0, 20.0, 30.0)
+
+
+def fixed_cost(rec, crit, input_units):
+    res = seg.segment_recording(rec, crit=crit)
+    if len(res.rows) < MIN_CHOICE_POSITIONS:
+        return np.nan
+    try:
+        return _cost(res, "acc", 1000.0, input_units)
+    except Exception:  # a refused calibration does not count as hand-tuned
+        return np.nan
+
+
+def one(path, sensors, counts=None):
+    rec = seg.read_recording(path)
+    units = "counts" if counts else None
+    sa, sg = (counts["acc"], counts["gyro"]) if counts else (1.0, 1.0)  # fixed thresholds: mg, °/s
+    gyro = GYRO_GRID if "gyro" in sensors else (3.0,)
+    default = fixed_cost(rec, Stillness(3.0 / sg, 30.0 / sa), units)
+    grid = {(g, a): fixed_cost(rec, Stillness(g / sg, a / sa), units) for g in gyro for a in ACC_GRID}
+    (g, a), best = min(((k, v) for k, v in grid.items() if np.isfinite(v)), key=lambda kv: kv[1])
+    choice = choose_multiplier(rec, {"acc": 1000.0}, input_units=units)
+    adaptive = _cost(choice.segment, "acc", 1000.0, units)
+    return default, best, (g, a), adaptive, choice
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    ap.add_argument("--positions", type=int, default=24)
+    args = ap.parse_args()
+    t0 = time.time()
+    print(f"{'recording':<34} {'fixed 3/30':>10} {'best hand':>10} {'(gyro, acc)':>12} {'adaptive':>10} "
+          f"{'k':>4} {'trim':>5} {'gyro':>5} {'pos':>4} {'adapt/best':>10}")
+    ratios = []
+    with tempfile.TemporaryDirectory() as d:
+        for seed in args.seeds:
+            r = recording(positions=args.positions, seed=seed)
+            cases = [("all sensors", ("gyro", "acc", "mag"), None), ("no gyro", ("acc", "mag"), None),
+                     ("counts (0.25 mg), acc+gyro", ("gyro", "acc"), {"acc": 0.25, "gyro": 0.05})]
+            for name, sensors, counts in cases:
+                path = os.path.join(d, f"rec{seed}.csv")
+                write_recording(path, r, sensors, counts=counts)
+                default, best, ga, adaptive, choice = one(path, sensors, counts)
+                ratios.append(adaptive / best)
+                print(f"seed {seed}, {name:<26} {default:10.3e} {best:10.3e} {str(ga):>12} {adaptive:10.3e} "
+                      f"{choice.multiplier:4g} {str(choice.trim):>5} {str(choice.gyro_factor):>5} {len(choice.segment.rows):4d} {adaptive / best:10.3f}")
+    print(f"adaptive / best hand-tuned: max {max(ratios):.3f}, median {np.median(ratios):.3f} (goal <= 1.02); "
+          f"{time.time() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
