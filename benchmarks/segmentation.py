@@ -63,7 +63,7 @@ def main():
     args = ap.parse_args()
     t0 = time.time()
     print(f"{'recording':<34} {'fixed 3/30':>10} {'best hand':>10} {'(gyro, acc)':>12} {'adaptive':>10} "
-          f"{'k':>4} {'trim':>5} {'gyro':>5} {'pos':>4} {'adapt/best':>10}")
+          f"{'k':>4} {'trim':>5} {'aux':>5} {'pos':>4} {'adapt/best':>10}")
     ratios = []
     with tempfile.TemporaryDirectory() as d:
         for seed in args.seeds:
@@ -76,7 +76,7 @@ def main():
                 default, best, ga, adaptive, choice = one(path, sensors, counts)
                 ratios.append(adaptive / best)
                 print(f"seed {seed}, {name:<26} {default:10.3e} {best:10.3e} {str(ga):>12} {adaptive:10.3e} "
-                      f"{choice.multiplier:4g} {str(choice.trim):>5} {str(choice.gyro_factor):>5} {len(choice.segment.rows):4d} {adaptive / best:10.3f}")
+                      f"{choice.multiplier:4g} {str(choice.trim):>5} {str(choice.aux_factor):>5} {len(choice.segment.rows):4d} {adaptive / best:10.3f}")
     print(f"adaptive / best hand-tuned: max {max(ratios):.3f}, median {np.median(ratios):.3f} (goal <= 1.02); "
           f"{time.time() - t0:.0f} s")
 

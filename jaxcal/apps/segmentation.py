@@ -7,10 +7,11 @@ motion into the averages. As in IMU-TK (Tedaldi, Pretto, Menegatti, ICRA 2014), 
 of a small set (`MULTIPLIERS`) is tried: segment, calibrate every sensor with a reference,
 and keep the k whose calibration fits best. How much of an interval's unsettled ends to
 trim depends on the recording the same way, so each k is tried with each trim bound of
-`TRIMS` (None: untrimmed), and — with a gyro — each weight of the gyro against the other
-sensors (`GYRO_FACTORS`: the gyro's thresholds at 1×, 3× those, or the gyro unused: a
-rocking that leaves the accelerometer's norm alone shows far above the gyro's noise);
-the setting with the best fit is kept.
+`TRIMS` (None: untrimmed), and — when the recording has sensors that are not calibrated
+(the gyro; the magnetometer without its reference) — each weight of those against the
+calibrated ones (`AUX_FACTORS`: their thresholds at 1×, 3×, or those sensors unused: a
+rocking that leaves the accelerometer's norm alone shows far above the gyro's noise); the
+setting with the best fit is kept.
 
 **Cost** of a calibration: the RMS of |ŷ| − reference over its m positions, taken per
 degree of freedom (× √(m / (m − 9))) so that a k which finds fewer positions is not favoured
@@ -20,7 +21,7 @@ tried and the two are averaged. A setting qualifies when it gives at least `min_
 positions (default `MIN_POSITIONS` + 3: residuals with 3 degrees of freedom), at least
 `KEEP` (80 %) of the most positions any setting found (a setting that loses positions loses
 data, and the fewer residuals the more a small one is luck), and every calibration
-converges and is not refused; ties go to the smaller k, the tighter trim, the stricter gyro.
+converges and is not refused; ties go to the smaller k, the tighter trim, the stricter other sensors.
 """
 
 from __future__ import annotations
@@ -36,11 +37,11 @@ from ..device import segmentation as seg
 from ..errors import InputError
 
 #: The multipliers tried (IMU-TK tries 1..10 × the variance; these are sd multiples).
-MULTIPLIERS = (1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0)
+MULTIPLIERS = (1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0)
 #: The trim bounds tried with each (`stillness.trim_settling`; None: untrimmed).
 TRIMS = (4.5, 6.0, 9.0, None)
-#: The gyro's thresholds against the other sensors' (math.inf: the gyro unused).
-GYRO_FACTORS = (1.0, 3.0, math.inf)
+#: The thresholds of the sensors not calibrated against the others' (math.inf: unused).
+AUX_FACTORS = (1.0, 3.0, math.inf)
 #: A setting must find at least this fraction of the most positions any setting found.
 KEEP = 0.8
 #: Positions a multiplier must give to be compared.
@@ -54,7 +55,7 @@ _ROWS = 64
 class Candidate:
     multiplier: float
     trim: float | None
-    gyro_factor: float | None
+    aux_factor: float | None  # None: every sensor is calibrated
     positions: int
     cost: dict  # sensor → relative residual per degree of freedom (NaN where refused)
     refused: str | None  # why this multiplier does not qualify, else None
@@ -68,7 +69,8 @@ class Choice:
     segment: seg.SegmentResult
     multiplier: float
     trim: float | None
-    gyro_factor: float | None  # None: no gyro in the recording
+    aux_factor: float | None  # the sensors not calibrated: their factor (None: there are none)
+    aux: tuple  # those sensors
     candidates: list
 
 
@@ -131,30 +133,39 @@ def choose_multiplier(rec: seg.Recording, references: dict, *, window: int = 64,
         raise InputError(f"min_positions must be at least {MIN_POSITIONS} (the nine-parameter model's)")
     prep = seg.prepare(rec, window)
     results, cands = {}, []
-    gs = GYRO_FACTORS if "gyro" in rec.sensors else (None,)
+    aux = tuple(s for s in rec.sensors if s not in refs)
+    gs = AUX_FACTORS if aux else (None,)
     for k, t, g in ((k, t, g) for k in ks for t in tr for g in gs):
         res = seg.segment_recording(prep, window=window, min_samples=min_samples, multiplier=k, trim=t,
-                                    gyro_factor=1.0 if g is None else g)
+                                    factors=None if g is None else {s: g for s in aux})
         results[k, t, g] = res
         cands.append(Candidate(k, t, g, len(res.rows), {s: math.nan for s in refs}, None))
-    if not any(r.rows or r.rejected for r in results.values()):
-        raise InputError(f"{rec.path}: no still interval at any multiplier ({_list(ks)} × the noise sd) in "
-                         f"{len(rec)} samples; is the unit ever still for --window ({window}) samples?")
+    if not any(r.rows for r in results.values()):
+        longest = max((max(r.rejected, default=0) for r in results.values()), default=0)
+        raise InputError(f"{rec.path}: no still interval of at least --min-samples ({min_samples}) samples at any "
+                         f"multiplier ({_list(ks)} × the noise sd; the longest: {longest} samples) in {len(rec)} "
+                         f"samples; hold each position still longer, or lower --min-samples")
     most = max(c.positions for c in cands)
+    seen = {}
     for c in cands:
-        res = results[c.multiplier, c.trim, c.gyro_factor]
+        res = results[c.multiplier, c.trim, c.aux_factor]
         if len(res.rows) < min_positions:
             c.refused = f"{len(res.rows)} positions, fewer than {min_positions}"
             continue
         if len(res.rows) < KEEP * most:
             c.refused = f"{len(res.rows)} positions, fewer than {KEEP:.0%} of the {most} found"
             continue
-        for s, ref in refs.items():
-            try:
-                c.cost[s] = _cost(res, s, ref, input_units)
-            except InputError as e:
-                c.refused = f"{s}: {str(e).splitlines()[0]}"
-                break
+        key = tuple(res.intervals)  # settings that find the same intervals share their calibrations
+        if key not in seen:
+            seen[key] = ({}, None)
+            for s, ref in refs.items():
+                try:
+                    seen[key][0][s] = _cost(res, s, ref, input_units)
+                except InputError as e:
+                    seen[key] = (seen[key][0], f"{s}: {str(e).splitlines()[0]}")
+                    break
+        cost, c.refused = seen[key]
+        c.cost.update(cost)
     ok = [c for c in cands if c.refused is None]
     if not ok:
         found = ", ".join(f"×{k:g}: {max(c.positions for c in cands if c.multiplier == k)}" for k in ks)
@@ -166,9 +177,9 @@ def choose_multiplier(rec: seg.Recording, references: dict, *, window: int = 64,
     for c in ok:
         c.score = float(np.mean([c.cost[s] / best[s] for s in refs]))
     pick = min(ok, key=lambda c: (c.score, c.multiplier, math.inf if c.trim is None else c.trim,
-                                  c.gyro_factor or 0.0))
-    return Choice(results[pick.multiplier, pick.trim, pick.gyro_factor], pick.multiplier, pick.trim,
-                  pick.gyro_factor, cands)
+                                  c.aux_factor or 0.0))
+    return Choice(results[pick.multiplier, pick.trim, pick.aux_factor], pick.multiplier, pick.trim,
+                  pick.aux_factor, aux, cands)
 
 
 def _list(ks) -> str:

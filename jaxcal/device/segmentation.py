@@ -122,7 +122,12 @@ def prepare(rec: Recording, window: int) -> Prepared:
                          f"record longer or pass a smaller --window")
     x = np.concatenate([rec.data[s] for s in rec.sensors], axis=1)
     sd = window_sd(x, window)
-    return Prepared(rec, window, x, sd, noise_sd(x, window))
+    noise = noise_sd(x, window)
+    if noise.source != "initial rest" and noise.source != "quietest windows":
+        raise InputError(f"{rec.path}: no still interval: in no window of --window ({window}) samples is every "
+                         f"{'/'.join(rec.sensors)} axis near its quietest at once, so the unit is never still (or "
+                         f"the noise cannot be told from motion); hold each position still for a few seconds")
+    return Prepared(rec, window, x, sd, noise)
 
 
 @dataclasses.dataclass
@@ -137,7 +142,7 @@ class SegmentResult:
     trimmed: int = 0  # samples cut off interval ends as unsettled
     intervals: list = dataclasses.field(default_factory=list)  # [start, stop) of every row
     trim: float | None = None  # the trim bound used (None: not trimmed)
-    gyro_factor: float | None = None  # the gyro's thresholds against the others' (adaptive, with a gyro)
+    factors: dict | None = None  # sensor → its thresholds' factor, where not 1 (adaptive)
 
 
 def _row(index: int, rec: Recording, a: int, b: int) -> dict:
@@ -153,14 +158,14 @@ def _row(index: int, rec: Recording, a: int, b: int) -> dict:
 
 def segment_recording(rec: Recording | Prepared, *, window: int = 64, min_samples: int = 100,
                       crit: Stillness | None = None, multiplier: float = DEFAULT_MULTIPLIER,
-                      trim: float | None = DEFAULT_TRIM, gyro_factor: float = 1.0) -> SegmentResult:
+                      trim: float | None = DEFAULT_TRIM, factors: dict | None = None) -> SegmentResult:
     """Find the still intervals of `rec` and average each of at least `min_samples` samples.
     `crit`: fixed thresholds (gyro and acc sd), untrimmed; otherwise `multiplier` × each
     axis's noise sd, and the unsettled ends trimmed with the bound `trim` (in noise sds of a
-    block mean, `stillness.trim_settling`; None: not trimmed). `gyro_factor` scales the
-    gyro's threshold and trim bound against the other sensors' (math.inf: the gyro is not
-    used): a rocking that leaves the accelerometer's norm alone can show far above the
-    gyro's noise."""
+    block mean, `stillness.trim_settling`; None: not trimmed). `factors` {sensor: f} scales
+    a sensor's threshold and trim bound (default 1; math.inf: the sensor is not used to find
+    stillness): a rocking that leaves the accelerometer's norm alone can show far above the
+    gyro's or the magnetometer's noise."""
     check_window(window, min_samples)
     prep = rec if isinstance(rec, Prepared) else None
     rec = prep.rec if prep else rec
@@ -185,11 +190,14 @@ def segment_recording(rec: Recording | Prepared, *, window: int = 64, min_sample
             raise InputError(f"--multiplier must be positive, got {multiplier}")
         if trim is not None and not trim > 0:
             raise InputError(f"--trim-sd must be positive, got {trim}")
-        if not gyro_factor > 0:
-            raise InputError(f"--gyro-factor must be positive, got {gyro_factor}")
+        factors = {s: float(f) for s, f in (factors or {}).items() if s in rec.sensors}
+        if not all(f > 0 for f in factors.values()):
+            raise InputError(f"sensor factors must be positive, got {factors}")
+        if all(math.isinf(factors.get(s, 1.0)) for s in rec.sensors):
+            raise InputError("at least one sensor must find stillness (a factor below infinity)")
         prep = prep or prepare(rec, window)
         noise = prep.noise
-        scale = noise.sd * np.repeat([gyro_factor if s == "gyro" else 1.0 for s in rec.sensors], 3)
+        scale = noise.sd * np.repeat([factors.get(s, 1.0) for s in rec.sensors], 3)
         spans = adaptive_intervals(prep.x, scale, multiplier, window=window, sd=prep.sd)
         trimmed = 0
         if trim is not None:
@@ -200,8 +208,7 @@ def segment_recording(rec: Recording | Prepared, *, window: int = 64, min_sample
             spans = cut
     res = SegmentResult([], [], len(rec), position_columns(rec.sensors), rec.sensors,
                         None if crit is not None else float(multiplier), noise, trimmed,
-                        trim=None if crit is not None else trim,
-                        gyro_factor=None if crit is not None or "gyro" not in rec.sensors else float(gyro_factor))
+                        trim=None if crit is not None else trim, factors=None if crit is not None else factors)
     for a, b in spans:
         if b - a < min_samples:
             res.rejected.append(b - a)
@@ -213,9 +220,9 @@ def segment_recording(rec: Recording | Prepared, *, window: int = 64, min_sample
 
 def segment(path, *, window: int = 64, min_samples: int = 100, crit: Stillness | None = None,
             multiplier: float = DEFAULT_MULTIPLIER, trim: float | None = DEFAULT_TRIM,
-            gyro_factor: float = 1.0) -> SegmentResult:
+            factors: dict | None = None) -> SegmentResult:
     """Find the still intervals of a record file (see the module docstring) and average
     each one of at least `min_samples` samples into a position."""
     check_window(window, min_samples)
     return segment_recording(read_recording(path), window=window, min_samples=min_samples, crit=crit,
-                             multiplier=multiplier, trim=trim, gyro_factor=gyro_factor)
+                             multiplier=multiplier, trim=trim, factors=factors)
