@@ -38,7 +38,8 @@ with make_bridge(args.bridge, args.port, timeout=2.0) as bridge:
 if emulator is not None:
     emulator.stop()
 
-# 2. segment: the still intervals (gyro and acc quiet), each averaged into one position
+# 2. segment: the still intervals (every axis within 4x its own noise sd, unsettled ends
+#    trimmed), each averaged into one position
 seg = segment("recording.csv", window=64, min_samples=100)
 write_positions("positions.csv", seg.rows)
 print(f"{len(seg.rows)} static positions found ({len(seg.rejected)} still intervals too short)")
