@@ -10,13 +10,21 @@ call that compiles), best of `--repeats`, with `block_until_ready` implied (the 
 copied to numpy). A 12 000-row log is then calibrated for the first time: it shares the
 16 384-row bucket (`calibration.bucket_rows`), so it compiles nothing (`TRACES` printed).
 
-Goal: warm 16 000-row time ≤ 1.5 × the 36-row time.
+Then the same two files through the command a user runs, `jaxcal calibrate FILE --sensor
+acc --reference 1000` in a fresh process each time, with a persistent compilation cache of
+this run only: first (cold cache) and warm (best of `--repeats`).
+
+Goal: warm 16 000-row time ≤ 1.5 × the 36-row time. In one process the ratio is set by
+reading and averaging 16 000 rows against a 3 ms solve; the command's ratio is what a user
+waits for.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import subprocess
+import sys
 import tempfile
 import time
 import warnings
@@ -71,6 +79,24 @@ def main():
     t = time.perf_counter()
     read_positions(big)
     print(f"reading the {a.rows}-row file alone: {time.perf_counter() - t:.3f} s")
+
+    env = {**os.environ, "JAXCAL_CACHE_DIR": os.path.join(d, "cache")}
+
+    def command(path):
+        t = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "jaxcal", "calibrate", path, "--sensor", "acc", "--reference",
+                               "1000"], env=env, capture_output=True, text=True)
+        if proc.returncode not in (0, 1):
+            raise SystemExit(f"jaxcal calibrate {path} failed ({proc.returncode}): {proc.stderr[-2000:]}")
+        return time.perf_counter() - t
+
+    cold = {name: command(path) for name, path in (("36 rows", small), (f"{a.rows} rows", big))}
+    warm = {}
+    for name, path in (("36 rows", small), (f"{a.rows} rows", big)):
+        warm[name] = min(command(path) for _ in range(a.repeats))
+        print(f"jaxcal calibrate, {name:>10}: cold cache {cold[name]:.2f} s, warm {warm[name]:.2f} s")
+    print(f"jaxcal calibrate, warm ratio {a.rows} / 36 rows: {warm[f'{a.rows} rows'] / warm['36 rows']:.2f} "
+          "(goal <= 1.5)")
 
 
 if __name__ == "__main__":

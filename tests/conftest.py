@@ -1,5 +1,5 @@
-"""Shared test set-up: float64, no persistent compilation cache, and helpers for files and
-the command line.
+"""Shared test set-up: float64, a persistent compilation cache of this test run only, and
+helpers for files and the command line.
 
 Fixtures:
 
@@ -24,9 +24,33 @@ import pytest
 jax.config.update("jax_enable_x64", True)
 
 # The CLI switches on JAX's persistent compilation cache in the user's cache directory.
-# Tests must not write there (and must not depend on what an earlier run left there), so
-# unless the caller chose a directory, switch it off for in-process and subprocess runs.
-os.environ.setdefault("JAXCAL_CACHE_DIR", "off")
+# Tests must not write there, nor depend on what an earlier run left there; but compiling
+# the same programs again in every worker and every CLI subprocess is most of the suite's
+# time. So, unless the caller chose a directory (or "off"), the first process of a run (the
+# xdist controller, or the only process with -n 0) makes a fresh directory, removed at its
+# exit; workers and subprocesses inherit it through the environment. In-process tests use
+# JAX's compilation cache only (programs are still traced, so counts of traces hold); the CLI
+# subprocesses use it as a user's CLI does.
+if "JAXCAL_CACHE_DIR" not in os.environ and "PYTEST_XDIST_WORKER" not in os.environ:
+    import atexit
+    import tempfile
+
+    _run_cache = tempfile.mkdtemp(prefix="jaxcal-test-cache-")
+    os.environ["JAXCAL_CACHE_DIR"] = _run_cache
+    atexit.register(shutil.rmtree, _run_cache, True)
+
+
+def _use_run_cache():
+    from jaxcal._config import cache_dir
+
+    d = cache_dir()
+    if d is not None and os.path.isdir(d):
+        jax.config.update("jax_compilation_cache_dir", d)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+_use_run_cache()
 
 
 def _raise_stack_limit(target=1 << 30):

@@ -381,9 +381,9 @@ def table2(result: DemoResult) -> str:
             f"with compass: both sensors and the rotation between their triads fitted as one compass on the paired",
             f"session ({c.n_positions} positions, {pathlib.Path(c.path).name}{'' if c.converged else '; NOT CONVERGED'}): "
             f"mag-to-acc rotation {vec(c.mag_to_acc_deg)} deg",
-            f"(sd {vec(c.mag_to_acc_sd_deg)}; truth {vec(c.mag_to_acc_truth_deg)}), predicted heading sd "
-            f"{c.heading_sd_rms:.3f} deg rms over attitudes (the calibration's share: the sweep's own position errors",
-            "come on top). A 0.2 deg rotation is about what 52 such positions resolve; see docs/compass.md for larger ones.",
+            f"(sd {vec(c.mag_to_acc_sd_deg)}; truth {vec(c.mag_to_acc_truth_deg)}); predicted heading sd",
+            f"{c.heading_sd_rms:.3f} deg rms over attitudes (the calibration's share; the sweep's own position errors come",
+            "on top). A 0.2 deg rotation is about what 52 such positions resolve; docs/compass.md shows larger ones.",
         ]
     return "\n".join(lines)
 
