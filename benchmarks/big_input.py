@@ -71,7 +71,7 @@ def main():
         best[name] = min(_run(path)[0] for _ in range(a.repeats))
         print(f"{name:>12}: first call {first[name]:.3f} s, warm {best[name]:.4f} s")
     ratio = best[f"{a.rows} rows"] / best["36 rows"]
-    print(f"warm ratio {a.rows} / 36 rows: {ratio:.2f} (goal <= 1.5)")
+    print(f"warm ratio {a.rows} / 36 rows in one process: {ratio:.2f} (reading and averaging against a cached solve)")
     before = calibration.TRACES[0]
     t, _ = _run(other)
     print(f"12000 rows, first call: {t:.3f} s, new traces of the core: {calibration.TRACES[0] - before} "
