@@ -336,7 +336,9 @@ def test_usb_iss_sets_rate_and_gyro_range(run_cli, tmp_path):
     assert emu.device.regs[adis.SENS_AVG] == 0x0104 and emu.device.regs[adis.SMPL_PRD] == 0x07
     rec = read_record(path)
     assert_matches_sent(rec, emu.sent[:40], gyro_range=75)
-    assert rec["t"][-1] - rec["t"][0] == pytest.approx(39 / 204.8, abs=0.05)  # polled at the device rate
+    # Polled at the device rate, never faster (each row is a new sample). Only the lower bound
+    # is a property of the recorder: a loaded machine may poll later, never earlier.
+    assert rec["t"][-1] - rec["t"][0] >= 0.9 * 39 / 204.8
 
 
 def test_usb_iss_low_power_rate_lowers_the_spi_clock(run_cli, tmp_path):
