@@ -96,43 +96,32 @@ def _settings(args):
     """The keyword arguments of `fit_compass_batch` that the options give (checked)."""
     from ..apps import igrf
     from ..errors import InputError
+    from .compass import dip_degrees, mag_field, noise_sds
 
     for name in ("acc_reference", "acc_noise_sd", "mag_noise_sd", "azimuth_sd", "max_heading_sd", "max_chi2_dof"):
         _positive(f"--{name.replace('_', '-')}", getattr(args, name))
     ref = str(args.mag_reference).lower()
     if igrf.place_given(args) and ref != "igrf":
         raise InputError("--lat/--lon/--alt-km/--date are for --mag-reference igrf")
-    if ref == "auto":
-        field = "auto"
-    elif ref == "igrf":
+    place = None
+    if ref == "igrf":
         place = igrf.field_from_args(args)
         print(f"field from {place[1]}")
-        field = place[0].magnitude("mG")
-    else:
-        try:
-            field = float(args.mag_reference)
-        except ValueError:
-            raise InputError(f"--mag-reference {args.mag_reference!r}: give |B| in mG, auto or igrf") from None
+    field = mag_field(args.mag_reference, place)
+    if ref not in ("auto", "igrf"):
         _positive("--mag-reference", field)
     dip = "free" if args.dip is None else str(args.dip).lower()
     if dip == "igrf":
         raise InputError("--dip igrf (a prior) is not in the batch: give the IGRF inclination as --dip DEG (fixed), "
                          "or fit the units one by one with jaxcal compass --dip igrf")
     if dip != "free":
-        try:
-            dip = float(args.dip)
-        except ValueError:
-            raise InputError(f"--dip {args.dip!r}: give free or an inclination in degrees") from None
-        if not -90 < dip < 90:
-            raise InputError(f"--dip {dip:g} is not an inclination (-90..90 degrees)")
+        dip = dip_degrees(args.dip, "free or an inclination in degrees")
     if args.mag_axes is not None and args.axes is not None:
         raise InputError("--mag-axes goes with --acc-axes (or alone); not with --axes")
     if args.mag_axes is not None and args.mag_axes.lower() == "auto":
         raise InputError("--mag-axes auto is not in the batch (every unit must share one mounting): find it with "
                          "jaxcal compass --mag-axes auto on one unit, then give it here")
-    if (args.acc_noise_sd is None) != (args.mag_noise_sd is None):
-        raise InputError("give both --acc-noise-sd and --mag-noise-sd, or neither")
-    noise = None if args.acc_noise_sd is None else {"acc": args.acc_noise_sd, "mag": args.mag_noise_sd}
+    noise = noise_sds(args)
     return dict(gravity=args.acc_reference, field=field, acc_axes=args.axes or args.acc_axes or "+X+Y+Z",
                 mag_axes=args.mag_axes or args.axes, dip=dip, nonlinear=args.nonlinear,
                 body=False if args.no_body else None, noise_sd=noise,

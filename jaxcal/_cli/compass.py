@@ -103,39 +103,21 @@ def run(args):
         raise InputError("--lat/--lon/--alt-km/--date are for --mag-reference igrf or --dip igrf")
     if place:
         print(f"field from {place[1]}")
-    ref = str(args.mag_reference).lower()
-    if ref == "auto":
-        field = "auto"
-    elif ref == "igrf":
-        field = place[0].magnitude("mG")
-    else:
-        try:
-            field = float(args.mag_reference)
-        except ValueError:
-            raise InputError(f"--mag-reference {args.mag_reference!r}: give |B| in mG, auto or igrf") from None
+    field = mag_field(args.mag_reference, place)
     dip, dip_prior = "free", None
     if str(args.dip).lower() == "igrf":
         dip_prior = (place[0].inclination_deg, args.dip_sd)
     elif str(args.dip).lower() != "free":
-        try:
-            dip = float(args.dip)
-        except ValueError:
-            raise InputError(f"--dip {args.dip!r}: give free, an inclination in degrees, or igrf") from None
-        if not -90 < dip < 90:
-            raise InputError(f"--dip {dip:g} is not an inclination (-90..90 degrees)")
+        dip = dip_degrees(args.dip, "free, an inclination in degrees, or igrf")
     if args.mag_axes is not None and args.axes is not None:
         raise InputError("--mag-axes goes with --acc-axes (or alone, the accelerometer's axes being +X+Y+Z); not with --axes")
     acc_axes = args.axes or args.acc_axes or "+X+Y+Z"
     mag_axes = args.mag_axes if args.mag_axes is None or args.mag_axes.lower() != "auto" else "auto"
     if mag_axes is None and args.axes is not None:
         mag_axes = args.axes
-    noise = None
-    if (args.acc_noise_sd is None) != (args.mag_noise_sd is None):
-        raise InputError("give both --acc-noise-sd and --mag-noise-sd, or neither")
-    if args.acc_noise_sd is not None:
-        if not (args.acc_noise_sd > 0 and args.mag_noise_sd > 0 and math.isfinite(args.acc_noise_sd + args.mag_noise_sd)):
-            raise InputError("noise sds must be positive numbers")
-        noise = {"acc": args.acc_noise_sd, "mag": args.mag_noise_sd}
+    noise = noise_sds(args)
+    if noise is not None and not (noise["acc"] > 0 and noise["mag"] > 0 and math.isfinite(noise["acc"] + noise["mag"])):
+        raise InputError("noise sds must be positive numbers")
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         fit = fit_compass(acc, mag, gravity=args.acc_reference, field=field, acc_axes=acc_axes, mag_axes=mag_axes, run=runs,
@@ -149,3 +131,43 @@ def run(args):
         save_compass(args.json, fit.to_json())
         print(f"wrote {args.json}")
     return 0 if fit.converged else 1
+
+
+# --- options shared with `jaxcal batch --compass` ----------------------------------------
+
+def mag_field(text, place=None):
+    """--mag-reference: "auto", or |B| in mG (`place`: the IGRF field and its description,
+    for igrf)."""
+    from ..errors import InputError
+
+    ref = str(text).lower()
+    if ref == "auto":
+        return "auto"
+    if ref == "igrf":
+        return place[0].magnitude("mG")
+    try:
+        return float(text)
+    except ValueError:
+        raise InputError(f"--mag-reference {text!r}: give |B| in mG, auto or igrf") from None
+
+
+def dip_degrees(text, choices: str) -> float:
+    """A fixed --dip in degrees (`choices`: what else the command takes, for the message)."""
+    from ..errors import InputError
+
+    try:
+        dip = float(text)
+    except ValueError:
+        raise InputError(f"--dip {text!r}: give {choices}") from None
+    if not -90 < dip < 90:
+        raise InputError(f"--dip {dip:g} is not an inclination (-90..90 degrees)")
+    return dip
+
+
+def noise_sds(args):
+    """--acc-noise-sd and --mag-noise-sd together as {"acc", "mag"}, or None for neither."""
+    from ..errors import InputError
+
+    if (args.acc_noise_sd is None) != (args.mag_noise_sd is None):
+        raise InputError("give both --acc-noise-sd and --mag-noise-sd, or neither")
+    return None if args.acc_noise_sd is None else {"acc": args.acc_noise_sd, "mag": args.mag_noise_sd}
