@@ -319,7 +319,8 @@ def test_json_round_trip(fit, session, tmp_path):
     (lambda r: r.update(format="jaxcal.calibration"), "format"),
     (lambda r: r.pop("dip_deg"), "missing key"),
     (lambda r: r["mag_to_acc"].update(matrix=[[2, 0, 0], [0, 1, 0], [0, 0, 1]]), "not a rotation"),
-    (lambda r: r["acc"]["params"].pop("b_x"), "acc.params"),
+    (lambda r: r["acc"]["params"].pop("b_x"), "acc: params lack b_x"),
+    (lambda r: r["mag"].update(format="jaxcal.compass"), "mag: format is 'jaxcal.compass'"),
     (lambda r: r.update(version=2), "version"),
 ])
 def test_a_bad_compass_json_is_refused(fit, tmp_path, edit, problem):

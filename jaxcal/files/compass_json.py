@@ -30,7 +30,7 @@ from ..core import compass as cm
 from ..core import compass_problem as cp
 from ..core import model
 from ..errors import InputError
-from .io import CALIBRATION_FORMAT, CALIBRATION_KEYS, _finite_or_none, read_json
+from .io import CALIBRATION_FORMAT, _finite_or_none, check_calibration, read_json
 
 COMPASS_FORMAT = "jaxcal.compass"
 COMPASS_VERSION = 1
@@ -100,17 +100,7 @@ def load_compass(path) -> dict:
     if missing:
         raise InputError(f"{path}: missing key(s) {', '.join(missing)}")
     for s in ("acc", "mag"):
-        sub = rec[s]
-        if not isinstance(sub, dict) or sub.get("format") != CALIBRATION_FORMAT:
-            raise InputError(f"{path}: {s!r} must be a calibration object (format {CALIBRATION_FORMAT!r})")
-        lack = [k for k in CALIBRATION_KEYS if k not in sub]
-        if lack:
-            raise InputError(f"{path}: {s} lacks {', '.join(lack)}")
-        params = sub["params"]
-        if not isinstance(params, dict) or any(
-                k not in params or isinstance(params[k], bool) or not isinstance(params[k], (int, float))
-                or not math.isfinite(params[k]) for k in model.PARAM_KEYS):
-            raise InputError(f"{path}: {s}.params must hold finite numbers {', '.join(model.PARAM_KEYS)}")
+        check_calibration(rec[s], f"{path}: {s}")
     _matrix(path, rec, "mag_to_acc")
     _matrix(path, rec, "body")
     for k in ("dip_deg", "field"):
