@@ -1,0 +1,73 @@
+"""The CLI's executable cache (`jaxcal._aot`): a warm call loads the compiled program from
+its file and gives the same numbers; a damaged file is compiled afresh and replaced."""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcal import _aot
+
+
+@pytest.fixture
+def cache(tmp_path):
+    before = _aot._DIR
+    _aot.activate(str(tmp_path))
+    _aot._LOADED.clear()
+    yield tmp_path / "executables"
+    _aot._DIR = before
+    _aot._LOADED.clear()
+
+
+def _program(traces):
+    def f(x, y):
+        traces.append(1)
+        return (jnp.sin(x) @ y, jnp.sum(y))
+
+    return jax.jit(f)
+
+
+def test_a_warm_call_loads_the_executable_without_tracing(cache):
+    x, y = jnp.arange(6.0).reshape(2, 3), jnp.ones(3)
+    traces = []
+    first = _aot.call("demo", _program(traces), (x, y))
+    assert len(traces) == 1 and len(os.listdir(cache)) == 1
+    _aot._LOADED.clear()  # as a new process would start
+    again = []
+    second = _aot.call("demo", _program(again), (x, y))
+    assert again == []  # loaded from the file: not traced
+    for a, b in zip(first, second):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(np.asarray(second[0]), np.sin(np.arange(6.0)).reshape(2, 3).sum(axis=1))
+
+
+def test_a_new_shape_is_a_new_entry(cache):
+    traces = []
+    _aot.call("demo", _program(traces), (jnp.ones((2, 3)), jnp.ones(3)))
+    _aot.call("demo", _program(traces), (jnp.ones((4, 3)), jnp.ones(3)))
+    assert len(traces) == 2 and len(os.listdir(cache)) == 2
+
+
+def test_a_damaged_file_is_compiled_afresh_and_replaced(cache):
+    x, y = jnp.ones((2, 3)), jnp.arange(3.0)
+    _aot.call("demo", _program([]), (x, y))
+    (path,) = list(cache.iterdir())
+    path.write_bytes(b"not an executable")
+    _aot._LOADED.clear()
+    traces = []
+    out = _aot.call("demo", _program(traces), (x, y))
+    assert len(traces) == 1
+    np.testing.assert_allclose(np.asarray(out[1]), 3.0)
+    assert path.read_bytes() != b"not an executable"
+
+
+def test_inactive_cache_is_plain_jit(cache, tmp_path):
+    _aot.activate(None)
+    traces = []
+    out = _aot.call("demo", _program(traces), (jnp.ones((2, 3)), jnp.ones(3)))
+    assert len(traces) == 1 and not any(tmp_path.iterdir())
+    np.testing.assert_allclose(np.asarray(out[1]), 3.0)
