@@ -5,12 +5,29 @@ independently (here, not from jaxcal's export code) from:
 - x-io Fusion v1.0.0–v1.1.2 Fusion/FusionCalibration.h `FusionCalibrationMagnetic`:
   `FusionVectorSubtract(FusionMatrixMultiplyVector(softIronMatrix, uncalibrated),
   hardIronOffset)`, i.e. S·m − h (v1.2.0 changed it to S·(m − h)).
+
+A compass's body-frame exports (C, Fusion, JSON) are compared with `jaxcal apply` itself
+(`jaxcal.apps.apply.apply_file`) on raw readings the compass model inverts.
 """
 
+import json
 import re
 
 import numpy as np
-from test_export import MAG, c_initialisers, raw_readings, record, truth
+import pytest
+from test_export import (
+    ACC,
+    MAG,
+    _compile_and_run,
+    _heading,
+    angles_deg,
+    c_initialisers,
+    fusion_inertial,
+    fusion_magnetic,
+    raw_readings,
+    record,
+    truth,
+)
 
 from jaxcal.files import io
 from jaxcal.files.export import export, load
@@ -35,3 +52,98 @@ def test_fusion_names_the_offset_of_its_older_magnetic_model(tmp_path):
     # the current model's offset in the older formula would be off by (S - I) b: the two differ
     assert not np.allclose(old, v["hardIronOffset"], rtol=0, atol=1e-4)
     assert "v1.2.0" in " ".join(res.notes)
+
+
+# --- a compass: body-frame vectors against `jaxcal apply`, and what they cannot hold ------
+
+def _compass(tmp_path, nonlinear=None, heading_offset=None):
+    """A compass JSON whose rotations are what `jaxcal.core.compass` builds (a 90° mounting
+    of the magnetometer times a small rotation, a small body alignment): the record
+    `jaxcal apply` and the exports both read."""
+    import jax.numpy as jnp
+
+    from jaxcal.core import compass as cm
+
+    w, beta = np.radians([1.0, -2.0, 3.0]), np.radians([0.0, 1.5, -2.0])
+    mount = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    r = np.asarray(cm.rotation_matrix(jnp.asarray(w))) @ mount
+    b = np.asarray(cm.rotation_matrix(jnp.asarray(beta)))
+    rec = {"format": "jaxcal.compass", "version": 1,
+           "acc": record(ACC, sensor="acc", units="mg", reference=1000.0), "mag": record(MAG),
+           "mag_to_acc": {"rotation_deg": np.degrees(w).tolist(), "matrix": r.tolist()},
+           "body": {"rotation_deg": np.degrees(beta).tolist(), "matrix": b.tolist(), "heading_offset_deg": heading_offset},
+           "dip_deg": 66.0, "field": 481.25, "gravity": 1000.0, "nonlinear": nonlinear,
+           "heading_sd_deg": {"rms": None, "max": None}, "converged": True, "method": "lm", "n_positions": 52,
+           "diagnostics": {}}
+    p = tmp_path / "compass.json"
+    io.save_json(p, rec)
+    return p
+
+
+def _session(tmp_path, path, n=300, seed=4):
+    """Raw paired readings at random attitudes within 60° of level (the compass model's
+    inverse), and what `jaxcal apply` makes of them."""
+    from jaxcal.apps.apply import apply_file
+    from jaxcal.core import compass as cm
+    from jaxcal.files.compass_json import compass_from_record, load_compass
+
+    c = compass_from_record(load_compass(path))[0]
+    rng = np.random.default_rng(seed)
+    rot = cm.euler_rotation(rng.uniform(0, 360, n), rng.uniform(-60, 60, n), rng.uniform(-60, 60, n))
+    acc, mag = (np.asarray(x) for x in cm.readings(c, rot))
+    csv = tmp_path / "paired.csv"
+    io.write_csv(csv, {**{f"acc_{a}": acc[:, i] for i, a in enumerate("xyz")},
+                       **{f"mag_{a}": mag[:, i] for i, a in enumerate("xyz")}})
+    out = apply_file(path, csv)
+    acc_b, mag_b = (np.column_stack([out[f"{s}_{a}"] for a in "xyz"]) for s in ("acc", "mag"))
+    return acc, mag, acc_b, mag_b, out["heading_deg"]
+
+
+def _firmware(fmt, res, acc, mag, tmp_path):
+    """Body-frame vectors from the exported numbers, each target's own way."""
+    if fmt == "c":
+        return (_compile_and_run(tmp_path, res.text, "jaxcal_acc_apply", acc),
+                _compile_and_run(tmp_path, res.text, "jaxcal_mag_apply", mag))
+    if fmt == "fusion":
+        v = c_initialisers(res.text)
+        return fusion_inertial(v, acc / 1000.0) * 1000.0, fusion_magnetic(v, mag)  # Fusion's accelerometer in g
+    t = {x["sensor"]: x for x in json.loads(res.text)["triads"]}
+    return tuple((raw - np.array(t[s]["bias"])) @ np.array(t[s]["matrix"]).T for s, raw in (("acc", acc), ("mag", mag)))
+
+
+@pytest.mark.parametrize("fmt", ["c", "fusion", "json"])
+def test_a_compass_export_matches_jaxcal_apply(tmp_path, fmt):
+    path = _compass(tmp_path)
+    acc, mag, acc_b, mag_b, _ = _session(tmp_path, path)
+    res = export(load(path), fmt)
+    assert res.exact
+    fa, fm = _firmware(fmt, res, acc, mag, tmp_path)
+    np.testing.assert_allclose(fa, acc_b, rtol=1e-6, atol=1e-6 * 1000.0)
+    np.testing.assert_allclose(fm, mag_b, rtol=1e-6, atol=1e-6 * 481.25)
+
+
+CUBIC = {"acc_cubic": [-0.0065, -0.0007, 0.0021], "mag_cubic": [-0.0009, -0.0030, -0.0013],
+         "form": "y + c * y**3 / reference**2, per axis, after the SEM"}
+
+
+@pytest.mark.parametrize("fmt", ["c", "fusion", "json"])
+def test_a_compass_with_cubic_terms_and_a_heading_offset_is_not_called_exact(tmp_path, fmt, run_cli):
+    """(It was: the cubic terms of `jaxcal compass --nonlinear` and the heading offset were
+    left out silently.) The reported heading and tilt errors bound what the exported
+    vectors give against `jaxcal apply`'s."""
+    path = _compass(tmp_path, nonlinear=CUBIC, heading_offset=0.8)
+    acc, mag, acc_b, mag_b, heading = _session(tmp_path, path)
+    res = export(load(path), fmt)
+    cubic, offset = res.losses
+    assert cubic.what == "cubic" and cubic.value == pytest.approx(0.0065)
+    assert offset.what == "heading_offset" and offset.value == pytest.approx(0.8) and "add it" in offset.text
+    bound = float(re.search(r"heading up to ([0-9.]+) deg \(inclination 66 deg, the compass's dip\)", cubic.text).group(1))
+    tilt = float(re.search(r"worst-case tilt error ([0-9.]+) deg", cubic.text).group(1))
+    fa, fm = _firmware(fmt, res, acc, mag, tmp_path)
+    err = (_heading(fa, fm) - _heading(acc_b, mag_b) + 180) % 360 - 180
+    assert 0.5 * bound < np.abs(err).max() <= 1.02 * bound + 1e-4
+    assert angles_deg(fa, acc_b).max() <= 1.01 * tilt + 1e-4
+    # apply's heading has the offset in it; the vectors do not
+    np.testing.assert_allclose((heading - _heading(acc_b, mag_b) + 180) % 360 - 180, 0.8, atol=1e-6)
+    code, _, err_text = run_cli("export", path, "--format", fmt, "--strict")
+    assert code == 2 and "cubic" in err_text and len(err_text.strip().splitlines()) == 1

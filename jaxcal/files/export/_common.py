@@ -217,29 +217,38 @@ def _wrap180(d):
     return (d + 180.0) % 360.0 - 180.0
 
 
-def heading_error_deg(mag_error: np.ndarray, inclination_deg: float, acc_error: np.ndarray | None = None) -> float:
+def _map(err, v):
+    """`err` · v for a matrix, `err(v)` for a function (an error that is not linear)."""
+    return err(v) if callable(err) else v @ np.asarray(err).T
+
+
+def heading_error_deg(mag_error, inclination_deg: float, acc_error=None) -> float:
     """Worst-case heading error over a grid of attitudes (yaw every 15°, pitch and roll
     −60…60° every 15°) at the given inclination, when the firmware's magnetometer vector is
-    `mag_error` · the true one (and its accelerometer's `acc_error` · the true one)."""
+    `mag_error` · the true one (and its accelerometer's `acc_error` · the true one). Either
+    may instead be a function of the true body vectors (n, 3), given with unit length (|y|
+    = the reference), that returns the firmware's."""
     c = _attitudes()
     inc = math.radians(inclination_deg)
     m_n = np.array([math.cos(inc), 0.0, math.sin(inc)])
     m_b = np.einsum("kji,j->ki", c, m_n)  # Cᵀ m_n
     f_b = np.einsum("kji,j->ki", c, np.array([0.0, 0.0, -1.0]))
-    f_fw = f_b if acc_error is None else f_b @ acc_error.T
-    err = _wrap180(_heading(f_fw, m_b @ mag_error.T) - _heading(f_b, m_b))
+    f_fw = f_b if acc_error is None else _map(acc_error, f_b)
+    err = _wrap180(_heading(f_fw, _map(mag_error, m_b)) - _heading(f_b, m_b))
     return float(np.max(np.abs(err)))
 
 
-def vector_error(err: np.ndarray, n: int = 2000) -> tuple[float, float]:
+def vector_error(err, n: int = 2000) -> tuple[float, float]:
     """Worst-case angle (degrees) between `err` · v and v, and worst relative change of
     |v|, over `n` directions spread evenly on the sphere (a Fibonacci lattice): the tilt
-    error of an accelerometer whose firmware applies `err` · (true calibrated vector)."""
+    error of an accelerometer whose firmware applies `err` · (true calibrated vector).
+    `err` may be a function of the unit vectors (|v| = the reference), as in
+    `heading_error_deg`."""
     k = np.arange(n) + 0.5
     z = 1.0 - 2.0 * k / n
     phi = math.pi * (1.0 + math.sqrt(5.0)) * k
     v = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], -1)
-    w = v @ err.T
+    w = _map(err, v)
     nw = np.linalg.norm(w, axis=-1)
     ang = np.degrees(np.arccos(np.clip(np.sum(v * w, -1) / nw, -1.0, 1.0)))
     return float(ang.max()), float(np.max(np.abs(nw - 1.0)))
@@ -312,3 +321,57 @@ def diagonal_part(cal: Sensor, inclination: float | None):
         text += f", heading up to {worst:.4f} deg (inclination {inc:g} deg, {source})"
         losses.append(Loss("cross_axis", largest, "", text))
     return d, losses
+
+
+# --- what a vector export of a compass cannot hold -----------------------------------------
+
+def _uncubic(p: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """y with y + c·y³ = p, per component (|y| ≈ 1: vectors in units of the reference)."""
+    y = p.copy()
+    for _ in range(30):  # a contraction for |3 c y²| < 1; |c| is 1e-2 at most
+        y = p - c * y**3
+    return y
+
+
+def compass_losses(cal: Compass, inclination: float | None) -> list:
+    """The parts of a compass calibration that body-frame matrices and biases cannot hold:
+    the per-axis cubic terms after the SEMs (`nonlinear`: y + c·y³/ref², `jaxcal compass
+    --nonlinear`) and the heading offset (added to the heading, `body.heading_offset_deg`).
+    Each as a `Loss`; the cubic terms with the heading error they cost over the attitude
+    grid at the compass's dip (else `inclination`, else 65°)."""
+    from ._result import Loss
+
+    losses = []
+    nl = cal.record.get("nonlinear") or {}
+    c_acc = np.asarray(nl.get("acc_cubic") or (0.0, 0.0, 0.0), dtype=float)
+    c_mag = np.asarray(nl.get("mag_cubic") or (0.0, 0.0, 0.0), dtype=float)
+    if c_acc.shape != (3,) or c_mag.shape != (3,) or not (np.all(np.isfinite(c_acc)) and np.all(np.isfinite(c_mag))):
+        raise InputError("the compass's nonlinear.acc_cubic / mag_cubic must be 3 finite numbers each")
+    largest = float(max(np.max(np.abs(c_acc)), np.max(np.abs(c_mag))))
+    if largest > EXACT_TOLERANCE:
+        if cal.dip_deg is not None and inclination is None:
+            inc, source = cal.dip_deg, "the compass's dip"
+        else:
+            inc, source = inclination_of(cal.acc, inclination)
+        b, r = cal.body, cal.mag_to_acc
+        # true body vectors -> the sensor frames -> the SEM outputs without the cubic -> body again
+        def acc_fw(v):
+            return _uncubic(v @ b, c_acc) @ b.T
+
+        def mag_fw(v):
+            return _uncubic(v @ b @ r, c_mag) @ (b @ r).T
+
+        worst = heading_error_deg(mag_fw, inc, acc_error=acc_fw)
+        tilt, _ = vector_error(acc_fw)
+        which, k = ("acc", c_acc) if np.max(np.abs(c_acc)) >= np.max(np.abs(c_mag)) else ("mag", c_mag)
+        i = int(np.argmax(np.abs(k)))
+        losses.append(Loss("cubic", largest, "",
+                           f"the cubic terms y + c*y^3/ref^2 are not written: largest {which} c_{'xyz'[i]} = "
+                           f"{k[i]:.3g} ({abs(k[i]) * 100:.3g} % of the reference at full scale); worst-case tilt "
+                           f"error {tilt:.4f} deg, heading up to {worst:.4f} deg (inclination {inc:g} deg, {source})"))
+    off = cal.record.get("body", {}).get("heading_offset_deg") if isinstance(cal.record.get("body"), dict) else None
+    if isinstance(off, (int, float)) and not isinstance(off, bool) and math.isfinite(off) and abs(off) > 0:
+        losses.append(Loss("heading_offset", abs(float(off)), "deg",
+                           f"the compass's heading offset {float(off):+.4f} deg is added to the heading, not held by "
+                           f"the vectors: add it to the heading the firmware computes"))
+    return losses

@@ -3,16 +3,17 @@
 
     out = M · (raw − b),   M = T · SF  (jaxcal.core.model.matrix; lower-triangular)
 
-Exact (to float32 rounding). The numbers are in the calibration's units (`--units` names
+Exact (to float32 rounding) for a sensor calibration. The numbers are in the calibration's units (`--units` names
 them for a calibration of an x,y,z file, which has none). A compass calibration gives both triads in the body frame:
-acc = B · M_a (a − b_a), mag = B · R · M_m (m − b_m) with R = `mag_to_acc`, B = `body`.
+acc = B · M_a (a − b_a), mag = B · R · M_m (m − b_m) with R = `mag_to_acc`, B = `body`;
+its cubic terms and heading offset, if fitted, are not written (reported as losses).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ._common import Compass
+from ._common import Compass, compass_losses
 from ._result import Export
 
 NAME = "c"
@@ -48,6 +49,7 @@ def _block(prefix: str, matrix: np.ndarray, bias: np.ndarray, units) -> list[str
 
 
 def export(cal, *, instance=None, inclination=None) -> Export:
+    losses = compass_losses(cal, inclination) if isinstance(cal, Compass) else []
     if isinstance(cal, Compass):
         parts = [("jaxcal_acc", cal.body @ cal.acc.matrix, cal.acc.bias, cal.acc.units),
                  ("jaxcal_mag", cal.body @ cal.mag_to_acc @ cal.mag.matrix, cal.mag.bias, cal.mag.units)]
@@ -66,5 +68,7 @@ def export(cal, *, instance=None, inclination=None) -> Export:
         lines += _block(prefix, m, b, units)
         values.update({f"{prefix}_bias[{i}]": float(b[i]) for i in range(3)})
         values.update({f"{prefix}_matrix[{i}][{j}]": float(m[i, j]) for i in range(3) for j in range(3)})
+    lines[3:3] = [f"/* DROPPED: {l.text} */" for l in losses]
     lines.append(f"#endif /* {guard} */")
-    return Export(NAME, "\n".join(lines) + "\n", values, (), ("out = matrix * (raw - bias): the bias is subtracted",))
+    return Export(NAME, "\n".join(lines) + "\n", values, tuple(losses),
+                  ("out = matrix * (raw - bias): the bias is subtracted",))
