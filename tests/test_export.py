@@ -34,6 +34,9 @@ MAG = {"alpha_yx_deg": 0.2323, "alpha_zx_deg": -0.6728, "alpha_zy_deg": -0.0817,
 ACC = {"alpha_yx_deg": -0.1899, "alpha_zx_deg": 0.0249, "alpha_zy_deg": -0.2157, "sf_x": 0.9966,
        "sf_y": 0.9997, "sf_z": 0.9967, "b_x": -14.05, "b_y": -5.01, "b_z": -4.22}
 NO_ANGLES = {**MAG, "alpha_yx_deg": 0.0, "alpha_zx_deg": 0.0, "alpha_zy_deg": 0.0}
+# Far enough from identity for PX4's loader to take every vector (its 0.01 threshold:
+# test_export_limits.py), mG.
+LOADABLE = {**NO_ANGLES, "sf_x": 1.03, "sf_y": 0.98, "sf_z": 1.015, "b_x": -25.0, "b_y": 14.0, "b_z": 30.0}
 
 
 def record(params, sensor="mag", units="mG", reference=481.25, **extra):
@@ -151,11 +154,17 @@ def test_ardupilot_compass_is_exact_without_angles(cal_file):
 
 
 def test_px4_mag_is_exact_without_angles(cal_file):
-    raw = raw_readings(NO_ANGLES, 481.25)
-    res = export(load(cal_file(NO_ANGLES)), "px4")
+    raw = raw_readings(LOADABLE, 481.25)
+    res = export(load(cal_file(LOADABLE)), "px4")
     out = px4_mag_correct(qgc(res.text), raw / 1000.0)  # mG -> gauss
     assert res.exact
-    np.testing.assert_allclose(out * 1000.0, truth(NO_ANGLES, raw), rtol=1e-6, atol=1e-6 * 481.25)
+    np.testing.assert_allclose(out * 1000.0, truth(LOADABLE, raw), rtol=1e-6, atol=1e-6 * 481.25)
+    # nearer identity, Correct is as exact, but PX4's loader may not take the numbers
+    res = export(load(cal_file(NO_ANGLES)), "px4")
+    out = px4_mag_correct(qgc(res.text), raw_readings(NO_ANGLES, 481.25) / 1000.0)
+    np.testing.assert_allclose(out * 1000.0, truth(NO_ANGLES, raw_readings(NO_ANGLES, 481.25)), rtol=1e-6,
+                               atol=1e-6 * 481.25)
+    assert [l.what for l in res.losses] == ["px4_load_threshold"]
 
 
 def test_fusion_magnetic_is_exact(cal_file):
@@ -240,7 +249,7 @@ def test_ardupilot_compass_drops_the_polar_rotation_and_says_how_much(cal_file):
 def test_px4_mag_loss_equals_ardupilots(cal_file):
     cal = load(cal_file(MAG))
     a, p = export(cal, "ardupilot"), export(cal, "px4")
-    assert a.losses == p.losses
+    assert a.losses == p.losses[:1] and p.losses[1].what == "px4_load_threshold"
     raw = raw_readings(MAG, 481.25)
     out = px4_mag_correct(qgc(p.text), raw / 1000.0) * 1000.0
     assert angles_deg(out, truth(MAG, raw)).max() <= p.losses[0].value + 1e-6
@@ -302,8 +311,8 @@ def test_the_reported_heading_error_of_an_accelerometer_bounds_the_firmware_head
 @pytest.mark.parametrize("fmt,apply", [("ardupilot", ardupilot_accel), ("px4", px4_acc_correct)])
 def test_accelerometers_without_cross_axis_terms_stay_within_the_reported_loss(cal_file, fmt, apply):
     res = export(load(cal_file(ACC, sensor="acc", units="mg", reference=1000.0)), fmt)
-    (loss,) = res.losses
-    assert loss.what == "cross_axis"
+    loss = res.losses[0]  # (PX4 adds its load threshold: test_export_limits.py)
+    assert loss.what == "cross_axis" and len(res.losses) == (2 if fmt == "px4" else 1)
     assert loss.value == pytest.approx(max(abs(math.radians(a)) for a in (-0.1899, 0.0249, -0.2157)), rel=0.01)
     tilt = float(re.search(r"worst-case tilt error ([0-9.]+) deg", loss.text).group(1))
     heading = float(re.search(r"heading up to ([0-9.]+) deg \(inclination 65", loss.text).group(1))

@@ -6,6 +6,12 @@ independently (here, not from jaxcal's export code) from:
   `FusionVectorSubtract(FusionMatrixMultiplyVector(softIronMatrix, uncalibrated),
   hardIronOffset)`, i.e. S·m − h (v1.2.0 changed it to S·(m − h)).
 
+- PX4 src/lib/sensor/calibration/Magnetometer.cpp and Accelerometer.cpp (src/lib/
+  sensor_calibration/ before): after a reboot `Reset()` (offset 0, scale 1, off-diagonal 0)
+  then `ParametersLoad()`, whose `set_offset`, `set_scale`, `set_offdiagonal` take a vector
+  only if `Vector3f(current - new).longerThan(0.01f)`; the newest magnetometer loader is
+  `set_offset(...) && set_scale(...) && set_offdiagonal(...)`.
+
 A compass's body-frame exports (C, Fusion, JSON) are compared with `jaxcal apply` itself
 (`jaxcal.apps.apply.apply_file`) on raw readings the compass model inverts.
 """
@@ -17,6 +23,7 @@ import numpy as np
 import pytest
 from test_export import (
     ACC,
+    LOADABLE,
     MAG,
     _compile_and_run,
     _heading,
@@ -24,6 +31,9 @@ from test_export import (
     c_initialisers,
     fusion_inertial,
     fusion_magnetic,
+    px4_acc_correct,
+    px4_mag_correct,
+    qgc,
     raw_readings,
     record,
     truth,
@@ -147,3 +157,88 @@ def test_a_compass_with_cubic_terms_and_a_heading_offset_is_not_called_exact(tmp
     np.testing.assert_allclose((heading - _heading(acc_b, mag_b) + 180) % 360 - 180, 0.8, atol=1e-6)
     code, _, err_text = run_cli("export", path, "--format", fmt, "--strict")
     assert code == 2 and "cubic" in err_text and len(err_text.strip().splitlines()) == 1
+
+
+# --- PX4's loader: what it takes of the parameter file after a reboot ---------------------
+
+def px4_after_reboot(p, sensor, i=0):
+    """The parameters PX4 applies after a reboot (the worst case of the loaders above)."""
+    s = "MAG" if sensor == "mag" else "ACC"
+
+    def vec(what):
+        return np.array([p[f"CAL_{s}{i}_{a}{what}"] for a in "XYZ"])
+
+    def longer_than(v, x):  # matrix::Vector::longerThan
+        return float(np.dot(v, v)) > x * x
+
+    off, scale, odiag = np.zeros(3), np.ones(3), np.zeros(3)
+    if longer_than(off - vec("OFF"), 0.01):
+        off = vec("OFF")
+    took_scale = longer_than(scale - vec("SCALE"), 0.01)
+    if took_scale:
+        scale = vec("SCALE")
+    if sensor == "mag" and took_scale and longer_than(odiag - vec("ODIAG"), 0.01):
+        odiag = vec("ODIAG")
+    out = {f"CAL_{s}{i}_{a}OFF": off[k] for k, a in enumerate("XYZ")}
+    out.update({f"CAL_{s}{i}_{a}SCALE": scale[k] for k, a in enumerate("XYZ")})
+    if sensor == "mag":
+        out.update({f"CAL_{s}{i}_{a}ODIAG": odiag[k] for k, a in enumerate("XYZ")})
+    return out
+
+
+def _attitudes(n=400, seed=5, inc=66.0):
+    from jaxcal.sim.simulator import rotation
+
+    rng = np.random.default_rng(seed)
+    c = rotation(rng.uniform(0, 360, n), rng.uniform(-60, 60, n), rng.uniform(-60, 60, n))  # body to NED
+    m_n = np.array([np.cos(np.radians(inc)), 0, np.sin(np.radians(inc))])
+    return np.einsum("kji,j->ki", c, m_n), np.einsum("kji,j->ki", c, np.array([0, 0, -1.0]))
+
+
+def test_px4_reports_the_calibration_its_loader_would_not_take(tmp_path):
+    """The bundled session's magnetometer (scales within 0.005 of 1, off-diagonals within
+    0.006 of 0, offsets 1.4 mG): PX4 would keep the identity after a reboot; the loss says
+    so and bounds the heading that costs."""
+    from jaxcal.core import model
+
+    p = tmp_path / "mag.json"
+    io.save_json(p, record(MAG))
+    res = export(load(p), "px4", instance=2, inclination=66)
+    rotation, threshold = res.losses
+    assert rotation.what == "rotation" and threshold.what == "px4_load_threshold"
+    assert "*OFF" in threshold.text and "*SCALE" in threshold.text and "*ODIAG" in threshold.text
+    bound = float(re.search(r"heading up to ([0-9.]+) deg", threshold.text).group(1))
+    m, f = _attitudes()
+    y = 481.25 * m
+    raw = np.asarray(model.invert(model.from_dict(MAG), y))
+    loaded = px4_after_reboot(qgc(res.text), "mag", 2)
+    assert loaded["CAL_MAG2_XSCALE"] == 1.0 and loaded["CAL_MAG2_XODIAG"] == 0.0
+    fw = px4_mag_correct(loaded, raw / 1000.0, 2)
+    err = (_heading(f, fw) - _heading(f, y) + 180) % 360 - 180
+    assert 0.5 * bound < np.abs(err).max() <= 1.02 * bound + 1e-4
+    assert np.abs(err).max() > 3 * rotation.value  # more than the rotation the symmetric matrix drops
+
+
+def test_px4_takes_a_calibration_far_from_identity(tmp_path):
+    p = tmp_path / "mag.json"
+    io.save_json(p, record(LOADABLE))
+    res = export(load(p), "px4")
+    assert res.exact and px4_after_reboot(qgc(res.text), "mag") == pytest.approx(qgc(res.text))
+
+
+def test_px4_accelerometer_scale_within_the_threshold_is_reported(tmp_path):
+    from jaxcal.core import model
+
+    p = tmp_path / "acc.json"
+    io.save_json(p, record(ACC, sensor="acc", units="mg", reference=1000.0))
+    res = export(load(p), "px4", inclination=66)
+    cross, threshold = res.losses
+    assert cross.what == "cross_axis" and threshold.what == "px4_load_threshold" and "*SCALE" in threshold.text and "*OFF" not in threshold.text
+    tilt = float(re.search(r"off by up to ([0-9.]+) deg", threshold.text).group(1))
+    bound = float(re.search(r"heading up to ([0-9.]+) deg", threshold.text).group(1))
+    m, f = _attitudes()
+    raw = np.asarray(model.invert(model.from_dict(ACC), 1000.0 * f)) * 9.80665 / 1000.0  # m/s^2
+    fw = px4_acc_correct(px4_after_reboot(qgc(res.text), "acc"), raw)
+    err = (_heading(fw, m) - _heading(f, m) + 180) % 360 - 180
+    assert 0.5 * bound < np.abs(err).max() <= 1.02 * bound + 1e-4
+    assert angles_deg(fw, f).max() <= 1.01 * tilt + 1e-4
