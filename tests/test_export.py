@@ -99,9 +99,11 @@ def c_initialisers(text):
 def ardupilot_correct_field(p, raw_mgauss, n=""):
     mag = raw_mgauss + np.array([p[f"COMPASS_OFS{n}_X"], p[f"COMPASS_OFS{n}_Y"], p[f"COMPASS_OFS{n}_Z"]])
     scale = p[f"COMPASS_SCALE{n}"]
-    if 0 < scale:  # have_scale_factor: within [MIN, MAX]; 1.0 is in range
+    if 1 / 1.5 <= scale <= 1.5:  # have_scale_factor: COMPASS_MIN_SCALE_FACTOR .. COMPASS_MAX_SCALE_FACTOR
         mag = mag * scale
     dx, dy, dz = (p[f"COMPASS_DIA{n}_{a}"] for a in "XYZ")
+    if dx == dy == dz == 0:  # an unset DIA is taken as 1, 1, 1
+        dx = dy = dz = 1.0
     ox, oy, oz = (p[f"COMPASS_ODI{n}_{a}"] for a in "XYZ")
     mat = np.array([[dx, ox, oy], [ox, dy, oz], [oy, oz, dz]])
     return mag @ mat.T
