@@ -105,6 +105,14 @@ def test_cli_reference_igrf_round_trip(run_cli, tmp_path):
     num = json.loads((tmp_path / "num.json").read_text())
     for k, v in rec["params"].items():
         assert v == pytest.approx(num["params"][k], rel=1e-9, abs=1e-12)
+    # The IGRF's inclination goes into the JSON, and an export's heading errors use it.
+    from jaxcal.files.export import export, load
+
+    inc = igrf.field(**PRAGUE).inclination_deg
+    assert rec["inclination_deg"] == pytest.approx(inc, rel=1e-12) and "inclination_deg" not in num
+    (loss,) = export(load(tmp_path / "igrf.json"), "ardupilot").losses
+    assert f"inclination {inc:g} deg, calibration)" in loss.text
+    assert "assumed" in export(load(tmp_path / "num.json"), "ardupilot").losses[0].text
 
 
 @needs_ppigrf

@@ -95,6 +95,11 @@ def paired_check(args, pos, res):
 def parse_reference(args, units):
     """The reference magnitude from --reference: a plain number in the data's units, or
     `igrf`, the IGRF |F| at --lat/--lon/--alt-km/--date converted to the data's units."""
+    return reference_and_field(args, units)[0]
+
+
+def reference_and_field(args, units):
+    """`parse_reference`, and the IGRF field it came from (None for a plain number)."""
     from ..apps import igrf
     from ..errors import InputError
 
@@ -111,14 +116,14 @@ def parse_reference(args, units):
         f, text = igrf.field_from_args(args)
         ref = f.magnitude(field_units)
         print(f"reference from {text} = {ref:.6g} {field_units}")
-        return ref
+        return ref, f
     if igrf.place_given(args):
         raise InputError("--lat/--lon/--alt-km/--date set the IGRF reference: use them with --reference igrf")
     try:
         ref = float(args.reference)
     except ValueError:
         raise InputError(f"--reference {args.reference!r} is not a number; give |y| in the data's units{' (' + units + ')' if units else ''}") from None
-    return ref
+    return ref, None
 
 
 def run(args):
@@ -134,7 +139,7 @@ def run(args):
     pos = read_positions(args.file, args.sensor, drop_invalid=args.drop_invalid, all_rows=args.all_rows)
     if pos.dropped:
         print(f"jaxcal calibrate: skipped {pos.dropped} invalid row(s)", file=sys.stderr)
-    ref = parse_reference(args, pos.units)
+    ref, field = reference_and_field(args, pos.units)
     if args.max_steps < 1:
         raise InputError(f"--max-steps must be at least 1, got {args.max_steps}")
     engine = engine_from_args(args)
@@ -176,6 +181,8 @@ def run(args):
     if outliers:
         print(f"  ({res.diagnostics['outlier_note']})")
     if args.json:
-        save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units))  # units: the calibrated output's
+        # units: the calibrated output's; an IGRF reference also gives the inclination (export's heading errors)
+        extra = {} if field is None else {"inclination_deg": field.inclination_deg}
+        save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units, **extra))
         print(f"wrote {args.json}")
     return 0 if res.converged else 1
