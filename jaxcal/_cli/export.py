@@ -13,9 +13,11 @@ convention, units and parameter names of the firmware that applies it:
 
 mg -> m/s^2 uses g = 9.80665 (ArduPilot's GRAVITY_MSS, PX4's CONSTANTS_ONE_G). Where a target
 cannot represent the calibration exactly (a symmetric matrix drops the rotation of T*SF's
-polar factor; ArduPilot's and PX4's accelerometers have no cross-axis terms) the closest
-representation is written and what was dropped is printed as numbers; --strict refuses
-instead (exit 2). A compass calibration exports to c, fusion and json only.
+polar factor; ArduPilot's and PX4's accelerometers have no cross-axis terms; PX4's loader
+skips a parameter vector within 0.01 of the one in use; a compass's cubic terms and heading
+offset are not a matrix) the closest representation is written and what was dropped is
+printed as numbers; --strict refuses instead (exit 2). A compass calibration exports to c,
+fusion and json only.
 
 The file goes to --out, or to stdout (the report then goes to stderr)."""
 
