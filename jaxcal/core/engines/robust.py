@@ -13,11 +13,16 @@ residuals, `problem.Problem`) from the previous fit.
 * `cauchy`: wᵢ = 1 within ±k, beyond it a Cauchy tail 1/(1 + ((|zᵢ| − k)/k)²):
   redescending, an outlier loses its pull.
 
-First, a start that the outliers do not pull: greedy backward elimination of up to
-`max_outliers` positions (each time the one whose removal lowers the studentised cost
-most, refitted from the previous fit); a removed position whose residual at the fit
-without it is beyond `REJECT_K` is rejected for good (re-weighting alone lets three 10–50 σ
-outliers among 21 positions pull the fit back), the others return. Then the IRLS rounds.
+First, the outliers are searched as least trimmed squares: the `max_outliers` positions
+whose removal lowers the studentised cost most — every subset of that size when there are
+at most `EXHAUSTIVE_MAX_SUBSETS` (1 330 for 21 positions), else a greedy backward
+elimination — refitted from the plain fit. A greedy search lets three 10–50 σ outliers
+mask each other (it removed clean positions first in 5 % of such units,
+benchmarks/robust.py); the exhaustive one does not. Then every removed position whose
+prediction residual at that fit is within `REJECT_K` studentised sds returns, all at once
+(one at a time, an outlier let back in lowers the next one's residual), and once more from
+the refit; the others are rejected for good. No position rejected: the answer is the plain
+fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 
 `k` is in units of the robust noise sd. Its default, 4, keeps every weight at 1 on clean
 data with a probability of ≈ 99 % per 21-position unit — and a unit whose weights are all 1
@@ -29,8 +34,12 @@ least-squares optimum, which a robust fit by design is not.
 
 from __future__ import annotations
 
+import itertools
+import math
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .. import _linalg, model
 from .. import problem as pb
@@ -44,11 +53,17 @@ def _sd_factor(vector, y):
     from ..diagnostics import residual_sd_factor
 
     return residual_sd_factor(vector, y)
-#: A position left out by the elimination is rejected for good when its prediction
-#: residual is beyond this many robust sds (or k, if larger): rare for clean data
-#: (benchmarks/robust.py counts how rare), certain for the 10–50 σ outliers of a steel desk.
-REJECT_K = 5.0
-#: The elimination refits once per row and candidate: only up to this many rows.
+#: A position left out by the search returns when its prediction residual at the fit
+#: without it is within this many studentised sds (the rms scale of that fit, on its own
+#: degrees of freedom). Chosen on benchmarks/robust.py (300 units, seed 0): 4.5 keeps 98–99 %
+#: of clean units exactly the plain fit and finds the 10–50 σ outliers; 5 lets more
+#: high-leverage outliers back (93.7 % of displaced units within 3 CRB sd against 95.3 %).
+REJECT_K = 4.5
+#: The search refits once per candidate subset: every subset of `max_outliers` positions up
+#: to this many subsets (21 positions: 1 330; 36: 7 140), else greedily ...
+EXHAUSTIVE_MAX_SUBSETS = 8000
+#: ... and only up to this many rows at all (above it, only the IRLS rounds: an outlier
+#: among thousands of rows pulls the fit little).
 ELIMINATE_MAX_ROWS = 128
 #: 1 / Φ⁻¹(3/4): a median absolute deviation times this estimates a normal sd.
 MAD_TO_SD = 1.4826
@@ -151,33 +166,48 @@ class Robust(AbstractEngine):
         def fit_w(w, start):
             return self.inner.run(y, weighted_problem(y, problem, w), start, intervals)
 
-        # 1. A start that outliers do not pull (IRLS from the least-squares fit cannot find
-        # them: with 9 parameters and 21 positions that fit spreads three outliers over
-        # every residual): greedy backward elimination of `max_outliers` positions, each
-        # time the one whose removal lowers the (studentised) cost most.
+        # 1. The outliers as least trimmed squares (IRLS from the least-squares fit cannot
+        # find them: with 9 parameters and 21 positions that fit spreads three outliers
+        # over every residual): the `max_outliers` positions whose removal lowers the
+        # studentised cost most.
         f = lambda v: model.residuals(model.from_vector(v), jnp.where(mask[:, None], y, 0.0), ref) / \
             _sd_factor(v, y)
         m = y.shape[0]
-        w = mask.astype(y.dtype)
-        v = first.vector
-        # One refit per candidate: for long logs (above `ELIMINATE_MAX_ROWS` rows) only the
-        # IRLS rounds run (an outlier among thousands of rows pulls the fit little).
-        for _ in range(self.max_outliers if m <= ELIMINATE_MAX_ROWS else 0):
-            cand = w[None, :] * (1.0 - jnp.eye(m, dtype=y.dtype))
-            vs = jax.vmap(lambda wc: fit_w(wc, v).vector)(cand)
+        real = mask.astype(y.dtype)
+        k = self.max_outliers if m <= ELIMINATE_MAX_ROWS else 0
+
+        def best(cand, start):
+            """The fit of the candidate weights (rows of `cand`) of lowest cost, keeping ≥ 3
+            degrees of freedom (else the weights `real` and `start` stand)."""
+            vs = jax.vmap(lambda wc: fit_w(wc, start).vector)(cand)
             cost = jax.vmap(lambda vv, wc: jnp.sum(wc * f(vv) ** 2))(vs, cand)
-            cost = jnp.where((w > 0) & mask & jnp.all(jnp.isfinite(vs), axis=1), cost, jnp.inf)
+            ok = (jnp.sum(cand, axis=1) >= 9 + 3) & jnp.all(jnp.isfinite(vs), axis=1)
+            cost = jnp.where(ok, cost, jnp.inf)
             i = jnp.argmin(cost)
-            go = (jnp.sum(w) - 1 >= 9 + 3) & jnp.isfinite(cost[i])  # keep ≥ 3 dof
-            w = jnp.where(go, cand[i], w)
-            v = jnp.where(go, vs[i], v)
-        # 2. IRLS with the loss from there: weights from the residuals standardised by a
-        # robust scale, re-fits until the weights no longer change.
-        # A removed position whose residual at the fit without it is beyond k is an outlier
-        # for good (weight 0: re-weighting alone would let it pull the fit back); the others
-        # return, and the loss weighs every remaining position.
+            go = jnp.isfinite(cost[i])
+            return jnp.where(go, cand[i], real), jnp.where(go, vs[i], start)
+
+        w, v = real, first.vector
+        if k and math.comb(m, k) <= EXHAUSTIVE_MAX_SUBSETS:
+            out = np.ones((math.comb(m, k), m))
+            for row, idx in enumerate(itertools.combinations(range(m), k)):
+                out[row, list(idx)] = 0.0
+            w, v = best(real[None, :] * jnp.asarray(out, dtype=y.dtype), v)
+        else:
+            for _ in range(k):
+                w, v = best(w[None, :] * (1.0 - jnp.eye(m, dtype=y.dtype)), v)
+        # 2. Removed positions return when their prediction residual at the fit without them
+        # is within REJECT_K: all at once, then once more from the refit. The others are
+        # outliers for good (weight 0: re-weighting alone would let them pull the fit back).
+        for _ in range(2):
+            z, _ = standardised_residuals(v, y, ref, mask, w, "rms")
+            back = mask & (w == 0) & (jnp.abs(z) <= jnp.maximum(self.k, REJECT_K))
+            w = jnp.where(back, 1.0, w)
+            v = jnp.where(jnp.any(back), fit_w(w, v).vector, v)
+        rejected = mask & (w == 0)
+        # 3. IRLS with the loss on the positions kept: weights from the residuals
+        # standardised by their scale, re-fits until the weights no longer change.
         z, _ = standardised_residuals(v, y, ref, mask, w, "rms")
-        rejected = mask & (w == 0) & (jnp.abs(z) > jnp.maximum(self.k, REJECT_K))
         w1 = jnp.where(mask & ~rejected, weights(z, self.loss, self.k), 0.0)
         start = fit_w(w1, v)
 
@@ -194,8 +224,8 @@ class Robust(AbstractEngine):
                     jnp.where(keep, w_prev, w)), None
 
         (sol, w_end), _ = jax.lax.scan(round_, (start, w1), None, length=self.rounds)
-        # 3. Every weight 1: no outlier, and the answer is the plain fit, bit for bit.
-        clean = jnp.all(jnp.where(mask, w_end == 1.0, True))
+        # No position rejected: no outlier, and the answer is the plain fit, bit for bit.
+        clean = ~jnp.any(rejected)
         return jax.tree.map(lambda a, b: jnp.where(clean, a, b), first,
                             sol._replace(iterations=first.iterations + sol.iterations))
 
