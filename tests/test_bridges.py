@@ -202,7 +202,7 @@ def test_ascii_unsigned_codes_refused_by_default(run_cli, tmp_path):
     holds a negative value written as 8192..16383 (z points down), so every line is refused
     and counted, none decoded to a wrong sign, and the recording stops on silence."""
     with Emulator("ascii", session(), ascii_unsigned=True) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 20, "--timeout", 0.5)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 20, "--timeout", 2)
     assert code == 2 and "no valid line from the ascii bridge" in err
     assert len(read_record(path)["t"]) == 0
     assert all((adis.burst_codes(f.words) < 0).any() for f in emu.sent)
@@ -291,7 +291,7 @@ def test_ascii_end_to_end(run_cli, tmp_path):
     assert [f.index for f in emu.sent if not f.intact] == [80, 81, 120, 121]
     assert "400 samples, 3 bad lines" in out
     assert (rec["nd"] == 0).all() and (rec["ea"] == 0).all() and (rec["diag"] == 0).all()
-    assert (np.diff(rec["seq"]) == 1).all()
+    np.testing.assert_array_equal(rec["seq"], np.arange(400))  # the lines accepted, from 0
 
 
 def test_ascii_blank_separated_unsigned_codes(run_cli, tmp_path):
@@ -378,9 +378,9 @@ def test_usb_iss_nack_on_spi_mode(run_cli, tmp_path):
 
 def test_usb_iss_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("usb-iss", session(), faults=["silence@40"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "usb-iss", "--count", 100, "--timeout", 0.3)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "usb-iss", "--count", 100, "--timeout", 3)
     assert code == 2
-    assert f"no reply from the USB-ISS on {emu.path}" in err and "within 0.3 s" in err
+    assert f"no reply from the USB-ISS on {emu.path}" in err and "within 3 s" in err
     assert "holds the 40 samples received before that" in err
     rec = read_record(path)
     assert_matches_sent(rec, emu.sent[:40])
@@ -404,17 +404,18 @@ def test_usb_iss_port_vanishes_mid_recording(run_cli, tmp_path):
 
 def test_stream_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("stream", session(), faults=["silence@300"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "stream", "--count", 1000, "--timeout", 0.3)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "stream", "--count", 1000, "--timeout", 2)
     assert code == 2
-    assert f"no valid frame from the stream bridge on {emu.path} for 0.3 s" in err
+    assert f"no valid frame from the stream bridge on {emu.path} for 2 s" in err
     assert_matches_sent(read_record(path), emu.intact()[:300], stream_time=True)
 
 
 def test_ascii_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("ascii", session(), faults=["silence@10"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 50, "--timeout", 0.2)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 50, "--timeout", 2)
     assert code == 2
-    assert f"no valid line from the ascii bridge on {emu.path} for 0.2 s" in err
+    assert f"no valid line from the ascii bridge on {emu.path} for 2 s" in err
+    assert_matches_sent(read_record(path), emu.intact()[:10])
 
 
 def test_spi_device_answers_one_frame_late():

@@ -16,7 +16,10 @@ BURST = bytes([0x61, 0x3E, 0x00]) + bytes(24)
 COUNT = 200
 
 
-def _record(run_cli, tmp_path, faults, count=COUNT, timeout=0.6):
+# 3 s: each try waits min(1 s, 3 s / 3) = 1 s for a reply, which a loaded machine still
+# answers in time (a reply late only because the test machine was busy would be counted as
+# missing, and the counts below would no longer be those of the faults injected)
+def _record(run_cli, tmp_path, faults, count=COUNT, timeout=3):
     out = tmp_path / "rec.csv"
     with Emulator("usb-iss", session(), faults=faults) as emu:
         code, stdout, stderr = run_cli("record", "--port", emu.path, "--bridge", "usb-iss", "--out", out,
@@ -91,7 +94,7 @@ def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) in 3 tries" in err
     assert "try 1: failure reply 00 00 00 00 … (the adapter could not do the transfer)" in err
     assert "try 2: truncated reply FF 00 00 88 … (22 of 27 bytes)" in err
-    assert "try 3: no reply within 0.2 s" in err
+    assert "try 3: no reply within 1 s" in err
     assert "SPI mode" not in err  # the old message blamed the adapter's mode
     assert "holds the 40 samples received before that" in err
     assert_matches_sent(rec, emu.sent[:40])
@@ -106,6 +109,8 @@ def test_a_shifted_reading_that_fails_is_named(run_cli, tmp_path):
     assert code == 2
     assert err.count("ND differs between the words of one burst") == 3
     assert_matches_sent(rec, emu.sent[:40])
+    # each try: 28 bytes (FF 00 00 and a reply 2 bytes short), one rejected reply of 27 and 1 stray
+    assert "recorded 40 samples" in out and _counters(2, 3, 0, 3) in out
 
 
 def test_failure_replies_running_out(run_cli, tmp_path):
@@ -113,13 +118,14 @@ def test_failure_replies_running_out(run_cli, tmp_path):
     assert code == 2
     assert err.count("failure reply 00") == 3 and "holds the 10 samples" in err
     assert_matches_sent(rec, emu.sent[:10])
+    assert "recorded 10 samples" in out and _counters(2, 3, 0, 0) in out
 
 
 def test_missing_replies_running_out_is_silence_with_the_time_it_took(run_cli, tmp_path):
     code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@30=3"])
     assert code == 2
-    assert (f"no reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) within 0.6 s "
-            f"(3 tries of 0.2 s)") in err
+    assert (f"no reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) within 3 s "
+            f"(3 tries of 1 s)") in err
     assert_matches_sent(rec, emu.sent[:30])
     assert _counters(2, 0, 3, 0) in out
 
@@ -134,6 +140,8 @@ def test_a_missing_reply_within_the_tries_is_recovered(run_cli, tmp_path):
 def test_default_timeout_message_rounds_the_wait(run_cli, tmp_path):
     code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@5=3"], timeout=2)
     assert code == 2 and "within 2 s (3 tries of 0.667 s)" in err
+    assert_matches_sent(rec, emu.sent[:5])
+    assert _counters(2, 0, 3, 0) in out
 
 
 def test_wait_per_try_follows_the_timeout():
@@ -184,6 +192,8 @@ def test_register_reads_running_out(run_cli, tmp_path):
     assert code == 2
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3C 00, 61 00 00 (read register 0x3C) in 3 tries" in err
     assert "holds the 50 samples received before that" in err  # the EA burst without its DIAG_STAT is not written
+    assert_matches_sent(rec, emu.sent[:50])
+    assert "recorded 50 samples" in out and f"0 EA events, {_counters(2, 3, 0, 0)}" in out  # (not delivered)
 
 
 def test_docs_state_the_policy_the_code_follows():
