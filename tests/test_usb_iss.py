@@ -45,6 +45,11 @@ FAULTS = [
     ("drop@40", [40], 1, 1, 0, 0),  # a truncated reply (5 bytes short)
     ("skip@40", [40], 1, 0, 1, 0),  # no reply at all
     ("fail@40", [40], 1, 1, 0, 0),  # the documented failure reply 00 …
+    # a late reply: missing within the wait, then sent ahead of the reply to the retry; it is
+    # the earlier of two whole replies that arrive together, and its 27 bytes are stray
+    ("late@40", [40], 1, 0, 1, 27),
+    ("flip@40", [40], 1, 1, 0, 0),  # ZACCL's sign bit flipped on the wire: +26 g with EA clear
+    ("flip@40=0x0B", [40], 1, 1, 0, 0),  # SUPPLY's bit 11: 0.05 V with EA clear
 ]
 
 
@@ -267,6 +272,26 @@ def test_a_register_reply_with_one_stray_byte_after_it_is_kept():
     br = _bridge([b"\xff\x00\x00", b"\xff\x40\x15\x99"])
     assert br.read_register(adis.PRODUCT_ID) == 0x4015
     assert (br.stats.rejected_replies, br.stats.stray_bytes) == (0, 1)
+
+
+def test_a_late_burst_reply_ahead_of_the_retrys_is_stray():
+    """No reply within the wait; then the late reply arrives with the reply to the retry
+    right behind it: the later of the two whole bursts is recorded, the late one is 27
+    stray bytes."""
+    w = session().words()[:2]
+    br = _bridge([b"", _reply(w[0]) + _reply(w[1])])
+    assert br.read().words[0].tolist() == w[1].tolist()
+    s = br.stats
+    assert (s.missed_replies, s.retries, s.rejected_replies, s.stray_bytes, s.samples) == (1, 1, 0, 27, 1)
+
+
+def test_two_whole_register_replies_are_refused():
+    """A register reply has no check of its own: FF 00 00 FF 40 15 may be a late reply and
+    this one, or this one and stray bytes, so the read is asked again."""
+    br = _bridge([b"\xff\x00\x00", b"\xff\x00\x00\xff\x40\x15", b"\xff\x00\x00", b"\xff\x40\x15"])
+    assert br.read_register(adis.PRODUCT_ID) == 0x4015
+    assert (br.stats.rejected_replies, br.stats.retries, br.stats.stray_bytes) == (1, 1, 3)
+    assert br.ser.writes == [b"\x61\x56\x00", b"\x61\x00\x00"] * 2
 
 
 VERSION, ACK = b"\x07\x08\x00", b"\xff\x00"

@@ -23,16 +23,21 @@ one exchange with these rules (issue 16):
    bits 13:12 clear (or TEMP's sign-extended), supply within 4.75..5.25 V ± 0.1 V and
    acceleration and field within 1.05 × ±18 g and ±2.5 gauss unless EA is set,
    temperature within −55..100 °C).
-4. When the first n bytes fail a check, or more bytes follow them at once, the input is
-   read until the port has been quiet for one read timeout, and two readings are checked:
-   the first n bytes (stray bytes after the reply) and the last n (stray bytes ahead of
-   it: a stale reply, garbage). The one that passes is the reply; the other bytes are
-   `stray_bytes`. If neither passes, or both pass and differ, the reply is *rejected*
-   (`rejected_replies`; its first n bytes count as the reply, the rest as stray); no
-   reply within `wait` is *missing* (`missed_replies`). Then the same command is sent
-   again (`retries`): at most `ISS_TRIES` = 3 tries per command. A burst sent again
-   reads the IMU's current sample; the wrecked one is not recorded. A register read
-   (`61 addr 00`, `61 00 00`) is retried as a pair: the second alone would answer for 0x00.
+4. When the first n bytes fail a check, or more bytes follow them at once, or the
+   exchange before had no reply (its reply may come late, ahead of this one), the input
+   is read until the port has been quiet for one read timeout, and two readings are
+   checked: the first n bytes (stray bytes after the reply) and the last n (stray bytes
+   ahead of it: a stale or late reply, garbage). The one that passes is the reply; the
+   other bytes are `stray_bytes`. When both pass and differ, a burst that arrived behind
+   a whole earlier reply (2n bytes or more) is the last reading — the adapter answers in
+   order, so the earlier one is a late reply — and anything else is *rejected*, as when
+   neither passes (`rejected_replies`; its first n bytes count as the reply, the rest as
+   stray): a register reply has no check that tells it from other bytes. No reply within
+   `wait` is *missing* (`missed_replies`); if it comes later, it is stray bytes. Then the
+   same command is sent again (`retries`): at most `ISS_TRIES` = 3 tries per command. A
+   burst sent again reads the IMU's current sample; the wrecked (or late) one is not
+   recorded. A register read (`61 addr 00`, `61 00 00`) is retried as a pair: the second
+   alone would answer for 0x00.
 5. When the tries run out the recording stops: `Silence` if no reply came at all (in
    3 × `wait` <= `timeout` seconds), `BadReplies` naming each try's reason otherwise.
    A NACK of `5A 02` (`00 <reason>`) is an answer, not a fault: it stops at once.
@@ -105,6 +110,7 @@ class UsbIssBridge(Bridge):
         self.sens_avg = None
         self.wait = min(ISS_MAX_WAIT, self.timeout / ISS_TRIES)
         self._next_poll = None
+        self._late_possible = False  # the last exchange had no reply: its reply may still come
 
     # -- bytes on the port
     def _port_call(self, fn, *a):
@@ -148,26 +154,33 @@ class UsbIssBridge(Bridge):
         return bytes(reply)
 
     # -- one exchange, checked; and retries
-    def _attempt(self, cmd: bytes, n_reply: int, check):
+    def _attempt(self, cmd: bytes, n_reply: int, check, *, self_checking: bool = False):
         """Send `cmd` once and return `check(reply)` (rules 1–4 of the module docstring);
-        raises `_Missing` or `_Rejected` (counted, input drained), or `_Refused`."""
+        raises `_Missing` or `_Rejected` (counted, input drained), or `_Refused`.
+        `self_checking`: the check tells a reply from other bytes (a burst), so that of two
+        whole replies that both pass, the later one is this command's (rule 4)."""
         self._clear_input()
         self._port_call(self.ser.write, cmd)
         reply = self._collect(n_reply)
         if not reply:
             self.stats.missed_replies += 1
+            self._late_possible = True
             raise _Missing(f"no reply within {self.wait:.3g} s")
         first, why = self._try_check(check, reply, n_reply)
-        if why is None and not self._port_call(lambda: self.ser.in_waiting):
+        late_possible, self._late_possible = self._late_possible, False
+        if why is None and not late_possible and not self._port_call(lambda: self.ser.in_waiting):
             return first  # the usual case: n bytes that pass, and nothing after them
-        # More bytes than a reply, or a reply that fails: read all there is, then look at
-        # both readings, the first n bytes and the last n (bytes ahead of the reply).
+        # More bytes than a reply, a reply that fails, or the first reply after a missing one
+        # (it may be the late one, with this command's right behind it): read all there is,
+        # then look at both readings, the first n bytes and the last n (bytes ahead of the reply).
         data = reply + self._drain()
         self.stats.stray_bytes += len(data) - min(len(data), n_reply)
         last, why_last = (first, why) if len(data) == len(reply) else self._try_check(check, data[-n_reply:], n_reply)
         if why is None and why_last is None:
-            if data[:n_reply] == data[-n_reply:] or first == last:
+            if data[:n_reply] == data[-n_reply:]:
                 return first
+            if self_checking and len(data) >= 2 * n_reply:
+                return last  # two whole replies: the adapter answers in order, the earlier was late
             why = (f"two readings pass, {_hex(data[:n_reply])} and {_hex(data[-n_reply:])} "
                    f"({len(data)} bytes arrived for a {n_reply}-byte reply)")
         elif why is None or why_last is None:
@@ -206,9 +219,9 @@ class UsbIssBridge(Bridge):
         raise BadReplies(f"no valid reply from the USB-ISS on {self.port} to {label} in {ISS_TRIES} tries ({tries}); "
                          f"check the USB cable and the wiring and power of the IMU, then unplug and replug the adapter")
 
-    def _exchange(self, cmd: bytes, n_reply: int, what: str, check):
+    def _exchange(self, cmd: bytes, n_reply: int, what: str, check, **kw):
         """One command, checked and retried: `check(reply)` of the first reply that passes."""
-        return self._retry(f"{_hex(cmd)} ({what})", lambda: self._attempt(cmd, n_reply, check))
+        return self._retry(f"{_hex(cmd)} ({what})", lambda: self._attempt(cmd, n_reply, check, **kw))
 
     def _check_transfer(self, n: int):
         def check(reply: bytes) -> bytes:
@@ -336,7 +349,7 @@ class UsbIssBridge(Bridge):
     def read(self, max_samples=None):
         self._pace()
         words = self._exchange(bytes([0x61, adis.BURST_CMD, 0x00]) + bytes(adis.BURST_BYTES),
-                               adis.BURST_BYTES + 3, "burst read", self._check_burst)
+                               adis.BURST_BYTES + 3, "burst read", self._check_burst, self_checking=True)
         t = self._now()
         diag = self.read_register(adis.DIAG_STAT) if (words & adis.EA_BIT).any() else 0
         return self._count(Batch(np.array([t]), np.array([self.stats.samples], dtype=np.int64), words,

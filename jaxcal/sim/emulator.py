@@ -37,6 +37,8 @@ command, counting every `61 3E 00 …` received, answered well or not):
 | `stale` | usb-iss | a stale `FF 00 00` (a late register-read reply) before the burst reply (whole behind it) |
 | `fail` | usb-iss | the documented failure reply `00 …` (as long as a good one) instead of the burst |
 | `regfail` | usb-iss | the next `arg` (default 1) register transfers after the burst (e.g. its DIAG_STAT read) get `00 …`; the IMU never sees them |
+| `late` | usb-iss | the burst reply is held back and sent just ahead of the reply to the next command (a reply that comes after the reader gave up waiting for it) |
+| `flip` | usb-iss | one bit of the burst reply flipped on the wire: `arg` = 0xWB flips bit B (0..F) of burst word W (0..B); default 0x6D, the sign bit of ZACCL (−1 g reads +26 g) |
 | `disconnect` | all | the port closes (after the reader has drained what was sent) |
 | `silence` | all | nothing more is sent or answered; the port stays open |
 
@@ -70,10 +72,11 @@ from .session import Session, make_session  # noqa: F401  (part of this module's
 from .spi import SpiDevice  # noqa: F401
 
 _JUNK = np.frombuffer(bytes(b for b in range(33, 127) if b not in b",-0123456789"), dtype=np.uint8)
-FAULTS = ("garbage", "drop", "crc", "skip", "ea", "stray", "stale", "fail", "regfail", "disconnect", "silence")
+FAULTS = ("garbage", "drop", "crc", "skip", "ea", "stray", "stale", "fail", "regfail", "late", "flip", "disconnect",
+          "silence")
 _FAULT_BRIDGES = {"garbage": BRIDGES, "drop": BRIDGES, "crc": ("stream",), "skip": BRIDGES,
                   "ea": ("stream", "usb-iss"), "stray": ("usb-iss",), "stale": ("usb-iss",), "fail": ("usb-iss",),
-                  "regfail": ("usb-iss",),
+                  "regfail": ("usb-iss",), "late": ("usb-iss",), "flip": ("usb-iss",),
                   "disconnect": BRIDGES, "silence": BRIDGES}
 
 # --- the emulator ------------------------------------------------------------------------
@@ -163,6 +166,7 @@ class Emulator:
         self._merge_next = False
         self._iss_skip = 0
         self._reg_fail = 0
+        self._iss_held = b""  # a late reply, sent ahead of the next one
         self.sent: list[SentFrame] = []
         self.max_lag = 0.0  # paced stream/ascii: the most the sending fell behind schedule (s)
         self.commands: list[bytes] = []
@@ -420,7 +424,8 @@ class Emulator:
                 if cmd[:1] == b"\x61" and cmd[1:3] == b"\x3e\x00":
                     bursts += 1
                 if reply:
-                    self._write_all(reply)
+                    self._write_all(self._iss_held + reply)  # a held (late) reply first: the adapter answers in order
+                    self._iss_held = b""
             if silent:
                 buf.clear()
 
@@ -476,7 +481,7 @@ class Emulator:
         if reg_f is not None:
             self._reg_fail = 1 if reg_f.arg is None else int(reg_f.arg)
         # garbage, stale and stray bytes around a reply leave the reply itself whole (intact);
-        # drop, fail and skip wreck or withhold it
+        # drop, fail, flip, late and skip wreck or withhold it
         for f in faults:
             if f.kind == "garbage":
                 pre += self.rng.integers(0, 256, 17 if f.arg is None else int(f.arg), dtype=np.uint8).tobytes()
@@ -490,9 +495,19 @@ class Emulator:
                 reply, kind, intact = reply[:-(5 if f.arg is None else int(f.arg))], "drop", False
             elif f.kind == "fail":
                 reply, kind, intact = b"\x00" + bytes(len(data)), "fail", False
+            elif f.kind == "flip":
+                word, bit = divmod(0x6D if f.arg is None else int(f.arg), 16)
+                if not 0 <= word < adis.BURST_WORDS:
+                    raise ValueError(f"flip@{k}=0x{f.arg:X}: burst word {word} does not exist (0..B)")
+                b = bytearray(reply)
+                b[3 + 2 * word + (bit < 8)] ^= 1 << bit % 8  # after FF and two don't-care bytes, big-endian
+                reply, kind, intact = bytes(b), "flip", False
         if self._iss_skip:
             self._iss_skip -= 1
             pre, reply, post, kind, intact = b"", b"", b"", "skip", False
+        elif any(f.kind == "late" for f in faults):
+            self._iss_held, kind, intact = pre + reply + post, "late", False
+            pre, reply, post = b"", b"", b""
         self.sent.append(SentFrame(k % n, k, 0, int(self.device.regs[adis.DIAG_STAT]), burst.copy(),
                                    intact, kind))
         return buf[:], pre + reply + post, None
