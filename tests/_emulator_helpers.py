@@ -14,10 +14,11 @@ from jaxcal.device.recording import RECORD_COLUMNS
 
 
 @functools.lru_cache(maxsize=None)
-def session(protocol="paper-acc", hold=150, move=40, seed=0, preset="adis16405-table1", start_position=0):
+def session(protocol="paper-acc", hold=150, move=40, seed=0, preset="adis16405-table1", start_position=0,
+            supply_v=5.0):
     """A (cached) emulator session; the simulator's JAX work is done once per test run."""
     return make_session(protocol=protocol, hold=hold, move=move, seed=seed, preset=preset,
-                        start_position=start_position)
+                        start_position=start_position, supply_v=supply_v)
 
 
 def read_record(path) -> dict[str, np.ndarray]:

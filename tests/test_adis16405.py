@@ -256,6 +256,30 @@ def test_check_burst_takes_flagged_out_of_band_values(kw):
     assert adis.check_burst(_good(ea=True, **kw)) is None
 
 
+@pytest.mark.parametrize("kw, diag, reason", [
+    (dict(supply_v=4.6), 0x0001, None), (dict(supply_v=4.6), 0x0013, None),
+    (dict(supply_v=4.6), 0x0010, "supply 4.599 V outside 4.75..5.25 V and DIAG_STAT 0x0010 does not flag it "
+                                 "(bit 0: supply below 4.75 V)"),
+    (dict(supply_v=4.6), 0x0002, "(bit 0: supply below"), (dict(supply_v=4.6), 0x0000, "DIAG_STAT 0x0000"),
+    (dict(supply_v=5.4), 0x0002, None), (dict(supply_v=5.4), 0x0001, "(bit 1: supply above 5.25 V)"),
+    (dict(acc=[0.0, 19000.0, 0.0]), 0x0010, None),
+    (dict(acc=[0.0, 19000.0, 0.0]), 0x0001, "acc_y 19001 mg beyond the ±18000 mg range and DIAG_STAT 0x0001 "
+                                            "does not flag it (bit 4: sensor overrange)"),
+    (dict(mag=[0.0, 0.0, -2700.0]), 0x0011, None), (dict(mag=[0.0, 0.0, -2700.0]), 0x0003, "mag_z -2700"),
+    (dict(temp_c=-60.0), 0xFFFF, "temperature -60"),  # no flag covers the temperature
+])
+def test_check_burst_with_ea_takes_only_what_diag_stat_flags(kw, diag, reason):
+    """With EA set and DIAG_STAT read, a value out of its band must be one DIAG_STAT flags:
+    bit 0 supply low, bit 1 supply high, bit 4 overrange (data-sheet DIAG_STAT)."""
+    why = adis.check_burst(_good(ea=True, **kw), diag=diag)
+    assert why is None if reason is None else reason in why
+
+
+def test_check_burst_with_ea_clear_takes_no_flag():
+    # EA clear: no DIAG_STAT flag is set, whatever value is passed
+    assert "with EA clear" in adis.check_burst(_good(supply_v=4.6), diag=0xFFFF)
+
+
 def test_check_burst_edges_of_the_bands():
     assert adis.check_burst(_good(supply_v=4.66)) is None and adis.check_burst(_good(supply_v=5.34)) is None
     assert adis.check_burst(_good(acc=[18890.0, 0, 0])) is None and adis.check_burst(_good(mag=[2620.0, 0, 0])) is None

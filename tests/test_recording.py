@@ -468,7 +468,7 @@ def test_record_help_states_the_rules(run_cli):
     for text in ("Exit codes: 0 stopped by --count/--duration; 1 an unexpected internal error",
                  "2 bad arguments, or the bridge failed", "130 Ctrl-C",
                  "bit k = word k\nin burst order (bit 0 SUPPLY, 1-3 X/Y/ZGYRO",
-                 "at most 3 tries, each waiting\nmin(1 s, timeout/3)",
+                 "at most 3 tries, each waiting min(1 s, timeout/3)", "only what DIAG_STAT flags may be out of range",
                  "d = (seq - previous) mod 65536, d = 1 is the next frame, 2..32768 a gap of d-1, and 0 or\n>= 32769 a bridge restart",
                  "LF or CR LF line ends; blank lines skipped; no underscores",
                  "seq starts at the first frame's own\ncounter"):

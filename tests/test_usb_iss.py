@@ -19,9 +19,9 @@ COUNT = 200
 # 3 s: each try waits min(1 s, 3 s / 3) = 1 s for a reply, which a loaded machine still
 # answers in time (a reply late only because the test machine was busy would be counted as
 # missing, and the counts below would no longer be those of the faults injected)
-def _record(run_cli, tmp_path, faults, count=COUNT, timeout=3):
+def _record(run_cli, tmp_path, faults, count=COUNT, timeout=3, sess=None):
     out = tmp_path / "rec.csv"
-    with Emulator("usb-iss", session(), faults=faults) as emu:
+    with Emulator("usb-iss", sess or session(), faults=faults) as emu:
         code, stdout, stderr = run_cli("record", "--port", emu.path, "--bridge", "usb-iss", "--out", out,
                                        "--count", count, "--timeout", timeout)
     assert emu.error is None
@@ -90,6 +90,35 @@ def test_every_fault_in_one_recording_counted_exactly(run_cli, tmp_path):
     assert f"{COUNT} samples, 1 EA events, {_counters(5, 4, 1, 5 + 3 + 7 + 1)}" in out
     row = np.flatnonzero(rec["ea"])
     assert len(row) == 1 and rec["diag"][row[0]] == 0x0010  # DIAG_STAT read after the EA burst
+
+
+def test_a_flagged_burst_is_checked_against_its_diag_stat(run_cli, tmp_path):
+    """EA lifts the range checks only for what DIAG_STAT flags: a burst with EA whose
+    DIAG_STAT says supply low (bit 0), and whose ZACCL sign bit flipped on the wire (+26 g),
+    is refused, since no overrange (bit 4) explains 26 g; the burst is sent again."""
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["ea@40=0x0001", "flip@40"])
+    assert code == 0, err
+    assert [f.index for f in emu.sent if not f.intact] == [40]
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert (rec["ea"] == 0).all() and (rec["diag"] == 0).all()  # the flagged burst was not written
+    assert f"{COUNT} samples, 0 EA events, {_counters(1, 1, 0, 0)}" in out
+    k = [i for i, c in enumerate(emu.commands) if c == BURST][40]
+    assert emu.commands[k + 1:k + 4] == [b"\x61\x3c\x00", b"\x61\x00\x00", BURST]  # DIAG_STAT, then again
+
+
+def test_a_weak_rail_flags_every_burst_and_the_checks_still_hold(run_cli, tmp_path):
+    """A USB rail below 4.75 V (the adapter gives at most 80 mA and the IMU draws 70): the
+    IMU sets DIAG_STAT bit 0, and EA, on every burst. The 4.55 V supply is recorded, as
+    DIAG_STAT explains it; the acceleration and field checks still apply, so the burst whose
+    ZACCL sign bit flipped (+26 g) is refused and read again."""
+    weak = session(supply_v=4.55)
+    faults = [f"ea@{k}=0x0001" for k in range(COUNT + 1)] + ["flip@60"]
+    code, out, err, rec, emu = _record(run_cli, tmp_path, faults, sess=weak)
+    assert code == 0, err
+    assert [f.index for f in emu.sent if not f.intact] == [60]
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert (rec["ea"] == 4095).all() and (rec["diag"] == 0x0001).all() and (rec["supply_v"] < 4.6).all()
+    assert f"{COUNT} samples, {COUNT} EA events, {_counters(1, 1, 0, 0)}" in out
 
 
 def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):

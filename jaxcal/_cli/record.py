@@ -10,9 +10,10 @@ arrive; a summary of the bridge's counters is printed at the end. --port takes a
 (/dev/ttyUSB0, COM3) or a pyserial URL (socket://host:port, rfc2217://host:port, loop://).
 
 usb-iss: a Devantech USB-ISS on the SPI bus. Input is cleared before every command; every reply
-is checked (first byte, length, and a burst's ND/EA flags, 12-bit words and value ranges); a bad
-or missing reply is drained and the command sent again, at most 3 tries, each waiting
-min(1 s, timeout/3). Counted: retries, rejected replies, missing replies, stray bytes.
+is checked (first byte, length, and a burst's ND/EA flags, 12-bit words and value ranges; with
+EA set, only what DIAG_STAT flags may be out of range); a bad or missing reply is drained and
+the command sent again, at most 3 tries, each waiting min(1 s, timeout/3). Counted: retries,
+rejected replies, missing replies, stray bytes.
 
 stream: jaxcal's binary frames (docs/stream-format.md). seq starts at the first frame's own
 counter and is unwrapped; garbage bytes are those of no accepted or CRC-failed frame; with

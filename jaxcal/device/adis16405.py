@@ -348,8 +348,9 @@ def decode_codes(codes, *, gyro_range: int = 300) -> Burst:
 # --- plausibility of a burst (for transports without a checksum) ----------------------
 
 #: The supply band of the data sheet (V) and the margin allowed around it before a burst
-#: without EA is taken for a wrecked one (the IMU's own comparator sets DIAG_STAT bit 0/1,
-#: and with it EA, outside the band; the margin keeps a rail at the edge from being refused).
+#: is taken for a wrecked one unless DIAG_STAT flags the supply (the IMU's own comparator
+#: sets DIAG_STAT bit 0/1, and with it EA, outside the band; the margin keeps a rail at the
+#: edge from being refused).
 SUPPLY_BAND_V = (4.75, 5.25)
 SUPPLY_MARGIN_V = 0.10
 #: Rated ranges (data-sheet Table 1): acc ±18 g, mag ±2.5 gauss. The gyro is not checked:
@@ -357,15 +358,18 @@ SUPPLY_MARGIN_V = 0.10
 #: ADC's ±409.55 °/s (every code of the 14-bit word is a rate it can report).
 ACC_RANGE_MG = 18000.0
 MAG_RANGE_MG = 2500.0
-#: A reading up to this factor beyond its rated range is accepted without EA (the overrange
-#: flag need not trip exactly at the rated value); beyond it, EA must be set.
+#: A reading up to this factor beyond its rated range is accepted without the overrange flag
+#: (it need not trip exactly at the rated value); beyond it, DIAG_STAT must flag it.
 RANGE_MARGIN = 1.05
 #: Temperature accepted at all: the operating range −40..+85 °C with 15 °C to spare.
 TEMP_LIMITS_C = (-55.0, 100.0)
 _UNUSED_12 = 0x3000  # bits 13:12 of the 12-bit words (TEMP, AUX_ADC) carry no data
+#: The DIAG_STAT bits that explain a value outside its band: supply below / above it, and
+#: a sensor overrange (acc, mag).
+DIAG_SUPPLY_LOW, DIAG_SUPPLY_HIGH, DIAG_OVERRANGE = 1 << 0, 1 << 1, 1 << 4
 
 
-def check_burst(words, *, gyro_range: int = 300) -> str | None:
+def check_burst(words, *, gyro_range: int = 300, diag: int | None = None) -> str | None:
     """Why one burst (12 words with flags, `BURST_ORDER`) cannot be what the IMU clocked
     out, or None if it passes every check. The checks, in order:
 
@@ -373,10 +377,16 @@ def check_burst(words, *, gyro_range: int = 300) -> str | None:
        DIAG_STAT, which is one register);
     2. each code fits its word: bits 13:12 of the 12-bit AUX_ADC word are 0, those of TEMP
        0 or a sign extension of its bit 11;
-    3. supply within `SUPPLY_BAND_V` ± `SUPPLY_MARGIN_V`, unless EA is set;
+    3. supply within `SUPPLY_BAND_V` ± `SUPPLY_MARGIN_V`, unless DIAG_STAT flags it (bit 0
+       below the band, bit 1 above it);
     4. acc and mag within `RANGE_MARGIN` × their rated range (±18 g, ±2.5 gauss), unless
-       EA is set (the IMU flags an overrange in DIAG_STAT, and so sets EA);
+       DIAG_STAT flags a sensor overrange (bit 4);
     5. temperature within `TEMP_LIMITS_C` (no flag covers it).
+
+    The flags that can excuse a value: none when EA is clear (no DIAG_STAT flag is set);
+    with EA set, those of `diag`, DIAG_STAT as read right after the burst. `diag=None` (not
+    read yet) excuses every flagged value, so that a caller checks the burst, reads
+    DIAG_STAT, and checks it again with the value.
 
     A burst read shifted by any number of bytes, or taken from another reply, fails one
     of these with near certainty (check 1 alone passes random data with odds ~1e-6)."""
@@ -394,15 +404,23 @@ def check_burst(words, *, gyro_range: int = 300) -> str | None:
     if w[11] & _UNUSED_12:
         return f"aux word 0x{int(w[11]):04X} has bits 13:12 set (a 12-bit unsigned register)"
     b = decode_burst(w, gyro_range=gyro_range)
-    flagged = bool(ea[0])
+    flags = 0 if not ea[0] else 0xFFFF if diag is None else int(diag)
+
+    def unflagged(bit: int, what: str) -> str:
+        return ("with EA clear" if not ea[0] else
+                f"and DIAG_STAT 0x{flags:04X} does not flag it (bit {bit.bit_length() - 1}: {what})")
+
     lo, hi = SUPPLY_BAND_V
-    if not flagged and not lo - SUPPLY_MARGIN_V <= b.supply_v <= hi + SUPPLY_MARGIN_V:
-        return f"supply {float(b.supply_v):.3f} V outside {lo}..{hi} V with EA clear"
-    if not flagged:
+    for out, bit, what in ((b.supply_v < lo - SUPPLY_MARGIN_V, DIAG_SUPPLY_LOW, f"supply below {lo} V"),
+                           (b.supply_v > hi + SUPPLY_MARGIN_V, DIAG_SUPPLY_HIGH, f"supply above {hi} V")):
+        if out and not flags & bit:
+            return f"supply {float(b.supply_v):.3f} V outside {lo}..{hi} V {unflagged(bit, what)}"
+    if not flags & DIAG_OVERRANGE:
         for name, v, rng, unit in (("acc", b.acc, ACC_RANGE_MG, "mg"), ("mag", b.mag, MAG_RANGE_MG, "mG")):
             k = int(np.argmax(np.abs(v)))
             if abs(v[k]) > RANGE_MARGIN * rng:
-                return f"{name}_{'xyz'[k]} {float(v[k]):.6g} {unit} beyond the ±{rng:g} {unit} range with EA clear"
+                return (f"{name}_{'xyz'[k]} {float(v[k]):.6g} {unit} beyond the ±{rng:g} {unit} range "
+                        f"{unflagged(DIAG_OVERRANGE, 'sensor overrange')}")
     if not TEMP_LIMITS_C[0] <= b.temp_c <= TEMP_LIMITS_C[1]:
         return f"temperature {float(b.temp_c):.1f} °C outside {TEMP_LIMITS_C[0]:g}..{TEMP_LIMITS_C[1]:g} °C"
     return None

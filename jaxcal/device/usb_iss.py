@@ -21,8 +21,10 @@ one exchange with these rules (issue 16):
    for `61` and `5A 02`; `00` is the documented failure reply, `07` for `5A 01`); for a
    burst, `adis16405.check_burst` (ND and EA the same on all 12 words, the 12-bit words'
    bits 13:12 clear (or TEMP's sign-extended), supply within 4.75..5.25 V ± 0.1 V and
-   acceleration and field within 1.05 × ±18 g and ±2.5 gauss unless EA is set,
-   temperature within −55..100 °C).
+   acceleration and field within 1.05 × ±18 g and ±2.5 gauss, temperature within
+   −55..100 °C). With EA set, DIAG_STAT is read and the burst checked again with it: only
+   a value that DIAG_STAT flags may leave its band (bit 0 supply low, bit 1 supply high,
+   bit 4 overrange); otherwise the burst is rejected and sent again, as in rule 4.
 4. When the first n bytes fail a check, or more bytes follow them at once, or the
    exchange before had no reply (its reply may come late, ahead of this one), the input
    is read until the port has been quiet for one read timeout, and two readings are
@@ -337,21 +339,36 @@ class UsbIssBridge(Bridge):
             time.sleep(max(0.0, self._next_poll - now))
         self._next_poll += self._interval
 
-    def _check_burst(self, reply: bytes) -> np.ndarray:
-        reply = self._check_transfer(adis.BURST_BYTES + 2)(reply)
-        words = adis.words_from_bytes(reply[2:])
-        why = adis.check_burst(words[0], gyro_range=self.gyro_range)
+    def _check_words(self, words: np.ndarray, diag: int | None = None) -> np.ndarray:
+        why = adis.check_burst(words[0], gyro_range=self.gyro_range, diag=diag)
         if why is not None:
             shown = " ".join(f"{int(w):04X}" for w in words[0, :4])
             raise _Rejected(f"burst words {shown} …: {why}")
         return words
 
+    def _check_burst(self, reply: bytes) -> np.ndarray:
+        return self._check_words(adis.words_from_bytes(self._check_transfer(adis.BURST_BYTES + 2)(reply)[2:]))
+
     def read(self, max_samples=None):
         self._pace()
-        words = self._exchange(bytes([0x61, adis.BURST_CMD, 0x00]) + bytes(adis.BURST_BYTES),
-                               adis.BURST_BYTES + 3, "burst read", self._check_burst, self_checking=True)
-        t = self._now()
-        diag = self.read_register(adis.DIAG_STAT) if (words & adis.EA_BIT).any() else 0
+        cmd = bytes([0x61, adis.BURST_CMD, 0x00]) + bytes(adis.BURST_BYTES)
+
+        def once():
+            """One burst and, with EA set, its DIAG_STAT, checked together: a value out of
+            its band must be one that DIAG_STAT flags (rule 3)."""
+            words = self._attempt(cmd, adis.BURST_BYTES + 3, self._check_burst, self_checking=True)
+            t = self._now()
+            if not (words & adis.EA_BIT).any():
+                return words, t, 0
+            diag = self.read_register(adis.DIAG_STAT)
+            try:
+                self._check_words(words, diag)
+            except _Rejected:
+                self.stats.rejected_replies += 1
+                raise
+            return words, t, diag
+
+        words, t, diag = self._retry(f"{_hex(cmd)} (burst read)", once)
         return self._count(Batch(np.array([t]), np.array([self.stats.samples], dtype=np.int64), words,
                                  np.array([diag], dtype=np.int64)))
 
