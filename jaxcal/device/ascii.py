@@ -15,7 +15,8 @@ flags), as many microcontroller bridges print them. The grammar (bytes):
 - Anything else is a **bad line**, counted in `bad_lines` and skipped: a wrong number of
   values, an empty field (`1,,2`), a trailing separator, `+5`, `0x10`, `1.5`, `20_68`
   (Python's `int()` would take it; this grammar does not), non-ASCII digits. A run of
-  more than 4096 bytes without LF (binary noise, the wrong `--bridge`) is one bad line.
+  more than 4096 bytes without LF (binary noise, the wrong `--bridge`) is one bad line,
+  however long it is and however it arrives: it is skipped up to and with its LF.
 
 ASCII carries no ND/EA flags and no DIAG_STAT: those are recorded as 0. `t` is host time
 since the port was opened; `seq` counts the lines accepted, from 0.
@@ -68,6 +69,7 @@ class AsciiBridge(Bridge):
             raise InputError(f"--ascii-codes must be signed or unsigned, got {codes!r}")
         self.codes = codes
         self._buf = bytearray()
+        self._overlong = False  # inside a run of more than _MAX_LINE bytes without LF: skip to its end
 
     def read(self, max_samples=None):
         deadline = time.monotonic() + self.timeout
@@ -79,6 +81,9 @@ class AsciiBridge(Bridge):
                     break
                 line = bytes(self._buf[:end])
                 del self._buf[:end + 1]
+                if self._overlong:  # the end of an overlong run, already counted
+                    self._overlong = False
+                    continue
                 if is_blank(line):
                     continue
                 w = parse_ascii_line(line, self.codes)
@@ -90,8 +95,11 @@ class AsciiBridge(Bridge):
                 break
             self._buf += self._read_bytes(deadline, "valid line")
             if len(self._buf) > _MAX_LINE and b"\n" not in self._buf:
-                # no end of line in sight (binary noise, wrong --bridge): one bad line, start over
-                self.stats.bad_lines += 1
+                # no end of line in sight (binary noise, wrong --bridge): one bad line however
+                # long the run, skipped up to its LF
+                if not self._overlong:
+                    self.stats.bad_lines += 1
+                    self._overlong = True
                 self._buf.clear()
         n = len(words)
         seq = self.stats.samples + np.arange(n)
@@ -101,3 +109,4 @@ class AsciiBridge(Bridge):
     def discard_pending(self):
         super().discard_pending()
         self._buf.clear()
+        self._overlong = False
