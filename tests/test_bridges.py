@@ -402,6 +402,15 @@ def test_usb_iss_port_vanishes_mid_recording(run_cli, tmp_path):
     assert "recorded 60 samples" in out
 
 
+def test_ascii_port_vanishes_mid_recording(run_cli, tmp_path):
+    with Emulator("ascii", session(), faults=["disconnect@60"]) as emu:
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 200)
+    assert code == 2
+    assert f"the ascii bridge on {emu.path} went away after 60 samples" in err
+    assert_matches_sent(read_record(path), emu.sent[:60])
+    assert len(emu.sent) == 60 and "recorded 60 samples" in out and "0 bad lines" in out
+
+
 def test_stream_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("stream", session(), faults=["silence@300"]) as emu:
         code, out, err, path = _record(run_cli, tmp_path, emu, "stream", "--count", 1000, "--timeout", 2)
@@ -446,11 +455,40 @@ def test_ascii_bridge_survives_binary_noise_without_line_ends():
         os.write(master, bytes(range(1, 10)) * 1000 + b"\n" + b"1,2,3,4,5,6,7,8,9,10,11,12\n")
         b = br.read()
         assert adis.burst_codes(b.words).tolist() == [list(range(1, 13))]
-        # the noise is one bad line, or two if it was cut at 4 kB before its end arrived
-        assert br.stats.bad_lines in (1, 2)
+        # the noise is one bad line, however the pty cut it into reads
+        assert br.stats.bad_lines == 1
         assert len(br._buf) == 0
     os.close(slave)
     os.close(master)
+
+
+class _ChunkedPort:
+    """A stand-in for a slow serial port: `data`, at most `chunk` bytes per read."""
+
+    def __init__(self, data: bytes, chunk: int):
+        self.data, self.chunk = bytearray(data), chunk
+
+    @property
+    def in_waiting(self):
+        return min(len(self.data), self.chunk)
+
+    def read(self, n):
+        out = bytes(self.data[:min(n, self.chunk)])
+        del self.data[:len(out)]
+        return out
+
+
+@pytest.mark.parametrize("chunk", [1000, 4097, 20000])
+def test_ascii_an_overlong_run_is_one_bad_line_however_it_arrives(chunk):
+    """9000 bytes without LF, then a good line: one bad line whether the run arrives in
+    pieces smaller than the 4096-byte limit, just above it, or whole (the rule of the docs)."""
+    from jaxcal.device.bridges import AsciiBridge
+
+    good = b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0\n"
+    br = AsciiBridge("unused", timeout=1)
+    br.ser, br._t0 = _ChunkedPort(bytes(range(1, 10)) * 1000 + b"\n" + good, chunk), 0.0
+    assert adis.burst_codes(br.read().words).tolist() == [SIGNED_LINE]
+    assert br.stats.bad_lines == 1 and br.stats.samples == 1 and not br._buf
 
 
 def test_emulator_command_line(run_cli, tmp_path):
