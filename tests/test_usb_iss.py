@@ -200,6 +200,10 @@ def test_emulator_refuses_a_fault_of_another_bridge():
         Emulator("usb-iss", session(), faults=["crc@3"])
     with pytest.raises(ValueError, match="fault 'stale' does not apply to the stream bridge"):
         Emulator("stream", session(), faults=["stale@3"])
+    with pytest.raises(ValueError, match="fault 'late' does not apply to the ascii bridge"):
+        Emulator("ascii", session(), faults=["late@3"])
+    with pytest.raises(ValueError, match=r"flip@3=192: give 0xWB, bit B \(0..F\) of burst word W \(0..B\)"):
+        Emulator("usb-iss", session(), faults=["flip@3=0xC0"])
 
 
 def test_check_burst_passes_every_emulated_burst():

@@ -38,7 +38,7 @@ command, counting every `61 3E 00 …` received, answered well or not):
 | `fail` | usb-iss | the documented failure reply `00 …` (as long as a good one) instead of the burst |
 | `regfail` | usb-iss | the next `arg` (default 1) register transfers after the burst (e.g. its DIAG_STAT read) get `00 …`; the IMU never sees them |
 | `late` | usb-iss | the burst reply is held back and sent just ahead of the reply to the next command (a reply that comes after the reader gave up waiting for it) |
-| `flip` | usb-iss | one bit of the burst reply flipped on the wire: `arg` = 0xWB flips bit B (0..F) of burst word W (0..B); default 0x6D, the sign bit of ZACCL (−1 g reads +26 g) |
+| `flip` | usb-iss | one bit of the burst reply flipped on the wire: `arg` = 0xWB flips bit B (0..F) of burst word W (0..B); default 0x6D, the sign bit of ZACCL (−1 g reads +26.3 g, +1 g reads −26.3 g) |
 | `disconnect` | all | the port closes (after the reader has drained what was sent) |
 | `silence` | all | nothing more is sent or answered; the port stays open |
 
@@ -151,6 +151,8 @@ class Emulator:
                 raise ValueError(f"unknown fault {f.kind!r}; choose one of {', '.join(FAULTS)}")
             if bridge not in _FAULT_BRIDGES[f.kind]:
                 raise ValueError(f"fault {f.kind!r} does not apply to the {bridge} bridge")
+            if f.kind == "flip" and f.arg is not None and not 0 <= int(f.arg) < adis.BURST_WORDS * 16:
+                raise ValueError(f"flip@{f.at}={f.arg}: give 0xWB, bit B (0..F) of burst word W (0..B)")
             self.faults.setdefault(f.at, []).append(f)
         self.gyro_range = gyro_range
         self.nack = nack
@@ -497,8 +499,6 @@ class Emulator:
                 reply, kind, intact = b"\x00" + bytes(len(data)), "fail", False
             elif f.kind == "flip":
                 word, bit = divmod(0x6D if f.arg is None else int(f.arg), 16)
-                if not 0 <= word < adis.BURST_WORDS:
-                    raise ValueError(f"flip@{k}=0x{f.arg:X}: burst word {word} does not exist (0..B)")
                 b = bytearray(reply)
                 b[3 + 2 * word + (bit < 8)] ^= 1 << bit % 8  # after FF and two don't-care bytes, big-endian
                 reply, kind, intact = bytes(b), "flip", False
