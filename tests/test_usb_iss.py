@@ -82,12 +82,14 @@ def test_the_shifted_reply_of_the_issue_is_not_recorded(run_cli, tmp_path):
 
 def test_every_fault_in_one_recording_counted_exactly(run_cli, tmp_path):
     faults = ["stray@20=5", "stale@40", "garbage@60=7", "drop@80=3", "skip@100", "fail@120", "ea@140=0x0010",
-              "stray@141", "fail@160", "fail@161"]  # two in a row: the third try succeeds
+              "stray@141", "fail@160", "fail@161",  # two in a row: the third try succeeds
+              "late@170", "flip@180", "ea@190=0x0001", "flip@190"]
     code, out, err, rec, emu = _record(run_cli, tmp_path, faults)
     assert code == 0, err
-    assert [f.index for f in emu.sent if not f.intact] == [80, 100, 120, 160, 161]
+    assert [f.index for f in emu.sent if not f.intact] == [80, 100, 120, 160, 161, 170, 180, 190]
     assert_matches_sent(rec, emu.intact()[:COUNT])
-    assert f"{COUNT} samples, 1 EA events, {_counters(5, 4, 1, 5 + 3 + 7 + 1)}" in out
+    # retries: drop, skip, fail ×3, late, flip ×2; missing: skip, late; stray: 5 + 3 + 7 + 1 + 27 (the late reply)
+    assert f"{COUNT} samples, 1 EA events, {_counters(8, 6, 2, 5 + 3 + 7 + 1 + 27)}" in out
     row = np.flatnonzero(rec["ea"])
     assert len(row) == 1 and rec["diag"][row[0]] == 0x0010  # DIAG_STAT read after the EA burst
 
