@@ -202,7 +202,7 @@ def test_ascii_unsigned_codes_refused_by_default(run_cli, tmp_path):
     holds a negative value written as 8192..16383 (z points down), so every line is refused
     and counted, none decoded to a wrong sign, and the recording stops on silence."""
     with Emulator("ascii", session(), ascii_unsigned=True) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 20, "--timeout", 0.5)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 20, "--timeout", 2)
     assert code == 2 and "no valid line from the ascii bridge" in err
     assert len(read_record(path)["t"]) == 0
     assert all((adis.burst_codes(f.words) < 0).any() for f in emu.sent)
@@ -291,7 +291,7 @@ def test_ascii_end_to_end(run_cli, tmp_path):
     assert [f.index for f in emu.sent if not f.intact] == [80, 81, 120, 121]
     assert "400 samples, 3 bad lines" in out
     assert (rec["nd"] == 0).all() and (rec["ea"] == 0).all() and (rec["diag"] == 0).all()
-    assert (np.diff(rec["seq"]) == 1).all()
+    np.testing.assert_array_equal(rec["seq"], np.arange(400))  # the lines accepted, from 0
 
 
 def test_ascii_blank_separated_unsigned_codes(run_cli, tmp_path):
@@ -378,9 +378,9 @@ def test_usb_iss_nack_on_spi_mode(run_cli, tmp_path):
 
 def test_usb_iss_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("usb-iss", session(), faults=["silence@40"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "usb-iss", "--count", 100, "--timeout", 0.3)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "usb-iss", "--count", 100, "--timeout", 3)
     assert code == 2
-    assert f"no reply from the USB-ISS on {emu.path}" in err and "within 0.3 s" in err
+    assert f"no reply from the USB-ISS on {emu.path}" in err and "within 3 s" in err
     assert "holds the 40 samples received before that" in err
     rec = read_record(path)
     assert_matches_sent(rec, emu.sent[:40])
@@ -402,19 +402,29 @@ def test_usb_iss_port_vanishes_mid_recording(run_cli, tmp_path):
     assert "recorded 60 samples" in out
 
 
+def test_ascii_port_vanishes_mid_recording(run_cli, tmp_path):
+    with Emulator("ascii", session(), faults=["disconnect@60"]) as emu:
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 200)
+    assert code == 2
+    assert f"the ascii bridge on {emu.path} went away after 60 samples" in err
+    assert_matches_sent(read_record(path), emu.sent[:60])
+    assert len(emu.sent) == 60 and "recorded 60 samples" in out and "0 bad lines" in out
+
+
 def test_stream_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("stream", session(), faults=["silence@300"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "stream", "--count", 1000, "--timeout", 0.3)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "stream", "--count", 1000, "--timeout", 2)
     assert code == 2
-    assert f"no valid frame from the stream bridge on {emu.path} for 0.3 s" in err
+    assert f"no valid frame from the stream bridge on {emu.path} for 2 s" in err
     assert_matches_sent(read_record(path), emu.intact()[:300], stream_time=True)
 
 
 def test_ascii_silence_names_bridge_and_port(run_cli, tmp_path):
     with Emulator("ascii", session(), faults=["silence@10"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 50, "--timeout", 0.2)
+        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 50, "--timeout", 2)
     assert code == 2
-    assert f"no valid line from the ascii bridge on {emu.path} for 0.2 s" in err
+    assert f"no valid line from the ascii bridge on {emu.path} for 2 s" in err
+    assert_matches_sent(read_record(path), emu.intact()[:10])
 
 
 def test_spi_device_answers_one_frame_late():
@@ -445,11 +455,40 @@ def test_ascii_bridge_survives_binary_noise_without_line_ends():
         os.write(master, bytes(range(1, 10)) * 1000 + b"\n" + b"1,2,3,4,5,6,7,8,9,10,11,12\n")
         b = br.read()
         assert adis.burst_codes(b.words).tolist() == [list(range(1, 13))]
-        # the noise is one bad line, or two if it was cut at 4 kB before its end arrived
-        assert br.stats.bad_lines in (1, 2)
+        # the noise is one bad line, however the pty cut it into reads
+        assert br.stats.bad_lines == 1
         assert len(br._buf) == 0
     os.close(slave)
     os.close(master)
+
+
+class _ChunkedPort:
+    """A stand-in for a slow serial port: `data`, at most `chunk` bytes per read."""
+
+    def __init__(self, data: bytes, chunk: int):
+        self.data, self.chunk = bytearray(data), chunk
+
+    @property
+    def in_waiting(self):
+        return min(len(self.data), self.chunk)
+
+    def read(self, n):
+        out = bytes(self.data[:min(n, self.chunk)])
+        del self.data[:len(out)]
+        return out
+
+
+@pytest.mark.parametrize("chunk", [1000, 4097, 20000])
+def test_ascii_an_overlong_run_is_one_bad_line_however_it_arrives(chunk):
+    """9000 bytes without LF, then a good line: one bad line whether the run arrives in
+    pieces smaller than the 4096-byte limit, just above it, or whole (the rule of the docs)."""
+    from jaxcal.device.bridges import AsciiBridge
+
+    good = b"2068,-1206,20,-20,0,0,-300,200,-200,900,0,0\n"
+    br = AsciiBridge("unused", timeout=1)
+    br.ser, br._t0 = _ChunkedPort(bytes(range(1, 10)) * 1000 + b"\n" + good, chunk), 0.0
+    assert adis.burst_codes(br.read().words).tolist() == [SIGNED_LINE]
+    assert br.stats.bad_lines == 1 and br.stats.samples == 1 and not br._buf
 
 
 def test_emulator_command_line(run_cli, tmp_path):

@@ -16,9 +16,12 @@ BURST = bytes([0x61, 0x3E, 0x00]) + bytes(24)
 COUNT = 200
 
 
-def _record(run_cli, tmp_path, faults, count=COUNT, timeout=0.6):
+# 3 s: each try waits min(1 s, 3 s / 3) = 1 s for a reply, which a loaded machine still
+# answers in time (a reply late only because the test machine was busy would be counted as
+# missing, and the counts below would no longer be those of the faults injected)
+def _record(run_cli, tmp_path, faults, count=COUNT, timeout=3, sess=None):
     out = tmp_path / "rec.csv"
-    with Emulator("usb-iss", session(), faults=faults) as emu:
+    with Emulator("usb-iss", sess or session(), faults=faults) as emu:
         code, stdout, stderr = run_cli("record", "--port", emu.path, "--bridge", "usb-iss", "--out", out,
                                        "--count", count, "--timeout", timeout)
     assert emu.error is None
@@ -42,6 +45,11 @@ FAULTS = [
     ("drop@40", [40], 1, 1, 0, 0),  # a truncated reply (5 bytes short)
     ("skip@40", [40], 1, 0, 1, 0),  # no reply at all
     ("fail@40", [40], 1, 1, 0, 0),  # the documented failure reply 00 …
+    # a late reply: missing within the wait, then sent ahead of the reply to the retry; it is
+    # the earlier of two whole replies that arrive together, and its 27 bytes are stray
+    ("late@40", [40], 1, 0, 1, 27),
+    ("flip@40", [40], 1, 1, 0, 0),  # ZACCL's sign bit flipped on the wire: +26 g with EA clear
+    ("flip@40=0x0B", [40], 1, 1, 0, 0),  # SUPPLY's bit 11: 0.05 V with EA clear
 ]
 
 
@@ -74,14 +82,45 @@ def test_the_shifted_reply_of_the_issue_is_not_recorded(run_cli, tmp_path):
 
 def test_every_fault_in_one_recording_counted_exactly(run_cli, tmp_path):
     faults = ["stray@20=5", "stale@40", "garbage@60=7", "drop@80=3", "skip@100", "fail@120", "ea@140=0x0010",
-              "stray@141", "fail@160", "fail@161"]  # two in a row: the third try succeeds
+              "stray@141", "fail@160", "fail@161",  # two in a row: the third try succeeds
+              "late@170", "flip@180", "ea@190=0x0001", "flip@190"]
     code, out, err, rec, emu = _record(run_cli, tmp_path, faults)
     assert code == 0, err
-    assert [f.index for f in emu.sent if not f.intact] == [80, 100, 120, 160, 161]
+    assert [f.index for f in emu.sent if not f.intact] == [80, 100, 120, 160, 161, 170, 180, 190]
     assert_matches_sent(rec, emu.intact()[:COUNT])
-    assert f"{COUNT} samples, 1 EA events, {_counters(5, 4, 1, 5 + 3 + 7 + 1)}" in out
+    # retries: drop, skip, fail ×3, late, flip ×2; missing: skip, late; stray: 5 + 3 + 7 + 1 + 27 (the late reply)
+    assert f"{COUNT} samples, 1 EA events, {_counters(8, 6, 2, 5 + 3 + 7 + 1 + 27)}" in out
     row = np.flatnonzero(rec["ea"])
     assert len(row) == 1 and rec["diag"][row[0]] == 0x0010  # DIAG_STAT read after the EA burst
+
+
+def test_a_flagged_burst_is_checked_against_its_diag_stat(run_cli, tmp_path):
+    """EA lifts the range checks only for what DIAG_STAT flags: a burst with EA whose
+    DIAG_STAT says supply low (bit 0), and whose ZACCL sign bit flipped on the wire (+26 g),
+    is refused, since no overrange (bit 4) explains 26 g; the burst is sent again."""
+    code, out, err, rec, emu = _record(run_cli, tmp_path, ["ea@40=0x0001", "flip@40"])
+    assert code == 0, err
+    assert [f.index for f in emu.sent if not f.intact] == [40]
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert (rec["ea"] == 0).all() and (rec["diag"] == 0).all()  # the flagged burst was not written
+    assert f"{COUNT} samples, 0 EA events, {_counters(1, 1, 0, 0)}" in out
+    k = [i for i, c in enumerate(emu.commands) if c == BURST][40]
+    assert emu.commands[k + 1:k + 4] == [b"\x61\x3c\x00", b"\x61\x00\x00", BURST]  # DIAG_STAT, then again
+
+
+def test_a_weak_rail_flags_every_burst_and_the_checks_still_hold(run_cli, tmp_path):
+    """A USB rail below 4.75 V (the adapter gives at most 80 mA and the IMU draws 70): the
+    IMU sets DIAG_STAT bit 0, and EA, on every burst. The 4.55 V supply is recorded, as
+    DIAG_STAT explains it; the acceleration and field checks still apply, so the burst whose
+    ZACCL sign bit flipped (+26 g) is refused and read again."""
+    weak = session(supply_v=4.55)
+    faults = [f"ea@{k}=0x0001" for k in range(COUNT + 1)] + ["flip@60"]
+    code, out, err, rec, emu = _record(run_cli, tmp_path, faults, sess=weak)
+    assert code == 0, err
+    assert [f.index for f in emu.sent if not f.intact] == [60]
+    assert_matches_sent(rec, emu.intact()[:COUNT])
+    assert (rec["ea"] == 4095).all() and (rec["diag"] == 0x0001).all() and (rec["supply_v"] < 4.6).all()
+    assert f"{COUNT} samples, {COUNT} EA events, {_counters(1, 1, 0, 0)}" in out
 
 
 def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):
@@ -91,7 +130,7 @@ def test_retries_running_out_stop_with_every_reason(run_cli, tmp_path):
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) in 3 tries" in err
     assert "try 1: failure reply 00 00 00 00 … (the adapter could not do the transfer)" in err
     assert "try 2: truncated reply FF 00 00 88 … (22 of 27 bytes)" in err
-    assert "try 3: no reply within 0.2 s" in err
+    assert "try 3: no reply within 1 s" in err
     assert "SPI mode" not in err  # the old message blamed the adapter's mode
     assert "holds the 40 samples received before that" in err
     assert_matches_sent(rec, emu.sent[:40])
@@ -106,6 +145,8 @@ def test_a_shifted_reading_that_fails_is_named(run_cli, tmp_path):
     assert code == 2
     assert err.count("ND differs between the words of one burst") == 3
     assert_matches_sent(rec, emu.sent[:40])
+    # each try: 28 bytes (FF 00 00 and a reply 2 bytes short), one rejected reply of 27 and 1 stray
+    assert "recorded 40 samples" in out and _counters(2, 3, 0, 3) in out
 
 
 def test_failure_replies_running_out(run_cli, tmp_path):
@@ -113,13 +154,14 @@ def test_failure_replies_running_out(run_cli, tmp_path):
     assert code == 2
     assert err.count("failure reply 00") == 3 and "holds the 10 samples" in err
     assert_matches_sent(rec, emu.sent[:10])
+    assert "recorded 10 samples" in out and _counters(2, 3, 0, 0) in out
 
 
 def test_missing_replies_running_out_is_silence_with_the_time_it_took(run_cli, tmp_path):
     code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@30=3"])
     assert code == 2
-    assert (f"no reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) within 0.6 s "
-            f"(3 tries of 0.2 s)") in err
+    assert (f"no reply from the USB-ISS on {emu.path} to 61 3E 00 00 … (burst read) within 3 s "
+            f"(3 tries of 1 s)") in err
     assert_matches_sent(rec, emu.sent[:30])
     assert _counters(2, 0, 3, 0) in out
 
@@ -134,6 +176,8 @@ def test_a_missing_reply_within_the_tries_is_recovered(run_cli, tmp_path):
 def test_default_timeout_message_rounds_the_wait(run_cli, tmp_path):
     code, out, err, rec, emu = _record(run_cli, tmp_path, ["skip@5=3"], timeout=2)
     assert code == 2 and "within 2 s (3 tries of 0.667 s)" in err
+    assert_matches_sent(rec, emu.sent[:5])
+    assert _counters(2, 0, 3, 0) in out
 
 
 def test_wait_per_try_follows_the_timeout():
@@ -158,6 +202,10 @@ def test_emulator_refuses_a_fault_of_another_bridge():
         Emulator("usb-iss", session(), faults=["crc@3"])
     with pytest.raises(ValueError, match="fault 'stale' does not apply to the stream bridge"):
         Emulator("stream", session(), faults=["stale@3"])
+    with pytest.raises(ValueError, match="fault 'late' does not apply to the ascii bridge"):
+        Emulator("ascii", session(), faults=["late@3"])
+    with pytest.raises(ValueError, match=r"flip@3=192: give 0xWB, bit B \(0..F\) of burst word W \(0..B\)"):
+        Emulator("usb-iss", session(), faults=["flip@3=0xC0"])
 
 
 def test_check_burst_passes_every_emulated_burst():
@@ -184,6 +232,8 @@ def test_register_reads_running_out(run_cli, tmp_path):
     assert code == 2
     assert f"no valid reply from the USB-ISS on {emu.path} to 61 3C 00, 61 00 00 (read register 0x3C) in 3 tries" in err
     assert "holds the 50 samples received before that" in err  # the EA burst without its DIAG_STAT is not written
+    assert_matches_sent(rec, emu.sent[:50])
+    assert "recorded 50 samples" in out and f"0 EA events, {_counters(2, 3, 0, 0)}" in out  # (not delivered)
 
 
 def test_docs_state_the_policy_the_code_follows():
@@ -257,6 +307,26 @@ def test_a_register_reply_with_one_stray_byte_after_it_is_kept():
     br = _bridge([b"\xff\x00\x00", b"\xff\x40\x15\x99"])
     assert br.read_register(adis.PRODUCT_ID) == 0x4015
     assert (br.stats.rejected_replies, br.stats.stray_bytes) == (0, 1)
+
+
+def test_a_late_burst_reply_ahead_of_the_retrys_is_stray():
+    """No reply within the wait; then the late reply arrives with the reply to the retry
+    right behind it: the later of the two whole bursts is recorded, the late one is 27
+    stray bytes."""
+    w = session().words()[:2]
+    br = _bridge([b"", _reply(w[0]) + _reply(w[1])])
+    assert br.read().words[0].tolist() == w[1].tolist()
+    s = br.stats
+    assert (s.missed_replies, s.retries, s.rejected_replies, s.stray_bytes, s.samples) == (1, 1, 0, 27, 1)
+
+
+def test_two_whole_register_replies_are_refused():
+    """A register reply has no check of its own: FF 00 00 FF 40 15 may be a late reply and
+    this one, or this one and stray bytes, so the read is asked again."""
+    br = _bridge([b"\xff\x00\x00", b"\xff\x00\x00\xff\x40\x15", b"\xff\x00\x00", b"\xff\x40\x15"])
+    assert br.read_register(adis.PRODUCT_ID) == 0x4015
+    assert (br.stats.rejected_replies, br.stats.retries, br.stats.stray_bytes) == (1, 1, 3)
+    assert br.ser.writes == [b"\x61\x56\x00", b"\x61\x00\x00"] * 2
 
 
 VERSION, ACK = b"\x07\x08\x00", b"\xff\x00"
