@@ -96,9 +96,14 @@ def compass_file(tmp_path):
     return p, r, b
 
 
-@pytest.mark.parametrize("fmt", ["ardupilot", "px4"])
-def test_a_compass_to_a_sensor_only_target_is_refused(compass_file, run_cli, fmt):
-    assert "compass" in _one_line_exit_2(run_cli, "export", compass_file[0], "--format", fmt)
+@pytest.mark.parametrize("fmt,names", [("ardupilot", ("COMPASS_OFS_X", "INS_ACCOFFS_X")),
+                                       ("px4", ("CAL_MAG0_XOFF", "CAL_ACC0_XOFF"))])
+def test_a_compass_exports_both_sensors_to_ardupilot_and_px4(compass_file, run_cli, fmt, names):
+    """(It was refused, exit 2: ArduPilot and PX4 were sensor-only targets; every target now
+    takes a compass. Its loss against `jaxcal apply`: test_export_compass.py.)"""
+    code, out, err = run_cli("export", compass_file[0], "--format", fmt)
+    assert code == 0 and all(n in out for n in names)
+    assert f"{fmt}: DROPPED all of it together" in err
 
 
 def test_a_compass_exports_to_fusion_in_the_body_frame(compass_file):

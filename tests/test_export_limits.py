@@ -66,26 +66,29 @@ def test_fusion_names_the_offset_of_its_older_magnetic_model(tmp_path):
 
 # --- a compass: body-frame vectors against `jaxcal apply`, and what they cannot hold ------
 
-def _compass(tmp_path, nonlinear=None, heading_offset=None):
+MOUNT_90 = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # acc = P · mag, a yaw of 90°
+
+
+def _compass(tmp_path, nonlinear=None, heading_offset=None, *, w_deg=(1.0, -2.0, 3.0), beta_deg=(0.0, 1.5, -2.0),
+             mount=MOUNT_90, acc=ACC, mag=MAG, name="compass.json"):
     """A compass JSON whose rotations are what `jaxcal.core.compass` builds (a 90° mounting
-    of the magnetometer times a small rotation, a small body alignment): the record
-    `jaxcal apply` and the exports both read."""
+    of the magnetometer times a small rotation, a small body alignment, unless given): the
+    record `jaxcal apply` and the exports both read."""
     import jax.numpy as jnp
 
     from jaxcal.core import compass as cm
 
-    w, beta = np.radians([1.0, -2.0, 3.0]), np.radians([0.0, 1.5, -2.0])
-    mount = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
-    r = np.asarray(cm.rotation_matrix(jnp.asarray(w))) @ mount
+    w, beta = np.radians(w_deg), np.radians(beta_deg)
+    r = np.asarray(cm.rotation_matrix(jnp.asarray(w))) @ np.asarray(mount, dtype=float)
     b = np.asarray(cm.rotation_matrix(jnp.asarray(beta)))
     rec = {"format": "jaxcal.compass", "version": 1,
-           "acc": record(ACC, sensor="acc", units="mg", reference=1000.0), "mag": record(MAG),
+           "acc": record(acc, sensor="acc", units="mg", reference=1000.0), "mag": record(mag),
            "mag_to_acc": {"rotation_deg": np.degrees(w).tolist(), "matrix": r.tolist()},
            "body": {"rotation_deg": np.degrees(beta).tolist(), "matrix": b.tolist(), "heading_offset_deg": heading_offset},
            "dip_deg": 66.0, "field": 481.25, "gravity": 1000.0, "nonlinear": nonlinear,
            "heading_sd_deg": {"rms": None, "max": None}, "converged": True, "method": "lm", "n_positions": 52,
            "diagnostics": {}}
-    p = tmp_path / "compass.json"
+    p = tmp_path / name
     io.save_json(p, rec)
     return p
 

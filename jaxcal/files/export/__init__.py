@@ -5,9 +5,9 @@
     result.losses    # what the target could not represent, as numbers (empty: exact)
 
 One module per target, each with `NAME`, `DESCRIPTION`, `INSTANCES` (the target's own
-numbering, first = default; empty when the target has none), `COMPASS` (whether it can hold
-a compass calibration) and `export(cal, *, instance, inclination)`. `FORMATS` is the
-registry the CLI's choices and the tests loop over.
+numbering, first = default; empty when the target has none) and `export(cal, *, instance,
+inclination)` taking a sensor or a compass calibration (`CUSTOM_ROTATION` = True where it also
+takes `custom_rotation`). `FORMATS` is the registry the CLI's choices and the tests loop over.
 """
 
 from __future__ import annotations

@@ -222,19 +222,20 @@ def _map(err, v):
     return err(v) if callable(err) else v @ np.asarray(err).T
 
 
-def heading_error_deg(mag_error, inclination_deg: float, acc_error=None) -> float:
+def heading_error_deg(mag_error, inclination_deg: float, acc_error=None, offset_deg: float = 0.0) -> float:
     """Worst-case heading error over a grid of attitudes (yaw every 15°, pitch and roll
     −60…60° every 15°) at the given inclination, when the firmware's magnetometer vector is
     `mag_error` · the true one (and its accelerometer's `acc_error` · the true one). Either
     may instead be a function of the true body vectors (n, 3), given with unit length (|y|
-    = the reference), that returns the firmware's."""
+    = the reference), that returns the firmware's. `offset_deg` is added to the true
+    heading (a compass's heading offset, which `jaxcal apply` adds and a firmware does not)."""
     c = _attitudes()
     inc = math.radians(inclination_deg)
     m_n = np.array([math.cos(inc), 0.0, math.sin(inc)])
     m_b = np.einsum("kji,j->ki", c, m_n)  # Cᵀ m_n
     f_b = np.einsum("kji,j->ki", c, np.array([0.0, 0.0, -1.0]))
     f_fw = f_b if acc_error is None else _map(acc_error, f_b)
-    err = _wrap180(_heading(f_fw, _map(mag_error, m_b)) - _heading(f_b, m_b))
+    err = _wrap180(_heading(f_fw, _map(mag_error, m_b)) - _heading(f_b, m_b) - offset_deg)
     return float(np.max(np.abs(err)))
 
 
@@ -254,8 +255,11 @@ def vector_error(err, n: int = 2000) -> tuple[float, float]:
     return float(ang.max()), float(np.max(np.abs(nw - 1.0)))
 
 
-def inclination_of(cal: Sensor, given: float | None) -> tuple[float, str]:
-    """The inclination for the heading-error figure and where it came from."""
+def inclination_of(cal: Sensor, given) -> tuple[float, str]:
+    """The inclination for the heading-error figure and where it came from. `given` is
+    degrees, None, or an already resolved (degrees, source) pair (a compass's dip)."""
+    if isinstance(given, tuple):
+        return given
     if given is not None:
         return float(given), "given"
     v = cal.record.get("inclination_deg")
@@ -269,13 +273,17 @@ def inclination_of(cal: Sensor, given: float | None) -> tuple[float, str]:
 EXACT_TOLERANCE = 1e-9
 
 
-def symmetric_part(cal: Sensor, inclination: float | None):
+def symmetric_part(cal: Sensor, inclination, to_body=None, name="T·SF"):
     """A firmware that applies a symmetric matrix S (ArduPilot's DIA/ODI, PX4's
     SCALE/ODIAG) gets S = P of the polar factorisation M = R P: S (y_m − b) = Rᵀ y_p, the
-    calibrated vector turned by R's angle. Returns (S, losses)."""
+    calibrated vector turned by R's angle. With `to_body` (G, a rotation: a compass's
+    body · mag_to_acc) the correction wanted is G M = (G R) P, the same S, and the rotation
+    dropped is G R (`name` says which matrix). Returns (S, losses)."""
     from ._result import Loss
 
     r, p = polar(cal.matrix)
+    if to_body is not None:
+        r = to_body @ r
     angle = rotation_angle_deg(r)
     losses = []
     if angle > math.degrees(EXACT_TOLERANCE):
@@ -283,22 +291,23 @@ def symmetric_part(cal: Sensor, inclination: float | None):
             inc, source = inclination_of(cal, inclination)
             worst = heading_error_deg(r.T, inc)
             losses.append(Loss("rotation", angle, "deg",
-                               f"a symmetric matrix drops the rotation of T·SF's polar factor, {angle:.4f} deg, "
+                               f"a symmetric matrix drops the rotation of {name}'s polar factor, {angle:.4f} deg, "
                                f"worth up to {worst:.4f} deg of heading (attitudes within 60 deg of level, "
                                f"inclination {inc:g} deg, {source})"))
         else:
             tilt, _ = vector_error(r.T)
             losses.append(Loss("rotation", angle, "deg",
-                               f"a symmetric matrix drops the rotation of T·SF's polar factor, {angle:.4f} deg "
+                               f"a symmetric matrix drops the rotation of {name}'s polar factor, {angle:.4f} deg "
                                f"(worst-case tilt error {tilt:.4f} deg)"))
     return p, losses
 
 
-def diagonal_part(cal: Sensor, inclination: float | None):
+def diagonal_part(cal: Sensor, inclination, to_body=None):
     """A firmware with per-axis scale factors only (ArduPilot's and PX4's accelerometer)
     gets D = diag(M) = SF: exact on x, and D (y_m − b) = D M⁻¹ y_p. Returns (D, losses)
     with the largest cross-axis term, the worst-case tilt (vector angle) error and the
-    heading error it costs at the inclination."""
+    heading error it costs at the inclination — in the body frame of rotation `to_body`
+    (G: the error G D M⁻¹ Gᵀ) when the sensor's frame is not the body's."""
     from ._result import Loss
 
     m = cal.matrix
@@ -309,6 +318,8 @@ def diagonal_part(cal: Sensor, inclination: float | None):
     losses = []
     if largest > EXACT_TOLERANCE:
         err = np.diag(d) @ np.linalg.inv(m)
+        if to_body is not None:
+            err = to_body @ err @ to_body.T
         tilt, norm = vector_error(err)
         i, j = np.unravel_index(np.argmax(cross), cross.shape)
         text = (f"no cross-axis terms: drops {'xyz'[i]}<-{'xyz'[j]} = {largest:.3g} ({math.degrees(largest):.4f} deg) "
@@ -321,57 +332,3 @@ def diagonal_part(cal: Sensor, inclination: float | None):
         text += f", heading up to {worst:.4f} deg (inclination {inc:g} deg, {source})"
         losses.append(Loss("cross_axis", largest, "", text))
     return d, losses
-
-
-# --- what a vector export of a compass cannot hold -----------------------------------------
-
-def _uncubic(p: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """y with y + c·y³ = p, per component (|y| ≈ 1: vectors in units of the reference)."""
-    y = p.copy()
-    for _ in range(30):  # a contraction for |3 c y²| < 1; |c| is 1e-2 at most
-        y = p - c * y**3
-    return y
-
-
-def compass_losses(cal: Compass, inclination: float | None) -> list:
-    """The parts of a compass calibration that body-frame matrices and biases cannot hold:
-    the per-axis cubic terms after the SEMs (`nonlinear`: y + c·y³/ref², `jaxcal compass
-    --nonlinear`) and the heading offset (added to the heading, `body.heading_offset_deg`).
-    Each as a `Loss`; the cubic terms with the heading error they cost over the attitude
-    grid at the compass's dip (else `inclination`, else 65°)."""
-    from ._result import Loss
-
-    losses = []
-    nl = cal.record.get("nonlinear") or {}
-    c_acc = np.asarray(nl.get("acc_cubic") or (0.0, 0.0, 0.0), dtype=float)
-    c_mag = np.asarray(nl.get("mag_cubic") or (0.0, 0.0, 0.0), dtype=float)
-    if c_acc.shape != (3,) or c_mag.shape != (3,) or not (np.all(np.isfinite(c_acc)) and np.all(np.isfinite(c_mag))):
-        raise InputError("the compass's nonlinear.acc_cubic / mag_cubic must be 3 finite numbers each")
-    largest = float(max(np.max(np.abs(c_acc)), np.max(np.abs(c_mag))))
-    if largest > EXACT_TOLERANCE:
-        if cal.dip_deg is not None and inclination is None:
-            inc, source = cal.dip_deg, "the compass's dip"
-        else:
-            inc, source = inclination_of(cal.acc, inclination)
-        b, r = cal.body, cal.mag_to_acc
-        # true body vectors -> the sensor frames -> the SEM outputs without the cubic -> body again
-        def acc_fw(v):
-            return _uncubic(v @ b, c_acc) @ b.T
-
-        def mag_fw(v):
-            return _uncubic(v @ b @ r, c_mag) @ (b @ r).T
-
-        worst = heading_error_deg(mag_fw, inc, acc_error=acc_fw)
-        tilt, _ = vector_error(acc_fw)
-        which, k = ("acc", c_acc) if np.max(np.abs(c_acc)) >= np.max(np.abs(c_mag)) else ("mag", c_mag)
-        i = int(np.argmax(np.abs(k)))
-        losses.append(Loss("cubic", largest, "",
-                           f"the cubic terms y + c*y^3/ref^2 are not written: largest {which} c_{'xyz'[i]} = "
-                           f"{k[i]:.3g} ({abs(k[i]) * 100:.3g} % of the reference at full scale); worst-case tilt "
-                           f"error {tilt:.4f} deg, heading up to {worst:.4f} deg (inclination {inc:g} deg, {source})"))
-    off = cal.record.get("body", {}).get("heading_offset_deg") if isinstance(cal.record.get("body"), dict) else None
-    if isinstance(off, (int, float)) and not isinstance(off, bool) and math.isfinite(off) and abs(off) > 0:
-        losses.append(Loss("heading_offset", abs(float(off)), "deg",
-                           f"the compass's heading offset {float(off):+.4f} deg is added to the heading, not held by "
-                           f"the vectors: add it to the heading the firmware computes"))
-    return losses

@@ -13,7 +13,8 @@ FORMATS = {m.NAME: m for m in (ardupilot, px4, c, fusion, jsonfile)}
 
 
 def export(cal: Sensor | Compass, fmt: str, *, instance: int | None = None, units: str | None = None,
-           sensor: str | None = None, inclination: float | None = None, strict: bool = False) -> Export:
+           sensor: str | None = None, inclination: float | None = None, strict: bool = False,
+           custom_rotation: bool = False) -> Export:
     """Export `cal` (from `load`) as target `fmt`.
 
     **Arguments:**
@@ -22,10 +23,12 @@ def export(cal: Sensor | Compass, fmt: str, *, instance: int | None = None, unit
     - `inclination`: degrees, for the heading error a dropped rotation costs (default the
       calibration's `inclination_deg`, else 65°).
     - `strict`: refuse (`InputError`) when the target cannot represent the calibration exactly.
+    - `custom_rotation`: a compass to ArduPilot: write its rotations to the body frame as
+      custom orientations (CUST_ROT1/2); the targets that have it set `CUSTOM_ROTATION`.
 
     **Returns:** an `Export`. Bad input — an unknown format, an instance the target does not
-    have, a compass for a sensor-only target, unknown units where physical ones are needed —
-    raises `InputError`."""
+    have, unknown units where physical ones are needed, `--units`/`--sensor` for a compass,
+    `custom_rotation` for a target without it or a sensor calibration — raises `InputError`."""
     if fmt not in FORMATS:
         raise InputError(f"unknown export format {fmt!r}; choose one of {', '.join(FORMATS)}")
     target = FORMATS[fmt]
@@ -35,15 +38,21 @@ def export(cal: Sensor | Compass, fmt: str, *, instance: int | None = None, unit
         raise InputError(f"--instance {instance}: {fmt} numbers its sensors "
                          f"{', '.join(map(str, target.INSTANCES))}")
     inst = instance if instance is not None else (target.INSTANCES[0] if target.INSTANCES else None)
+    if custom_rotation:
+        if not getattr(target, "CUSTOM_ROTATION", False):
+            have = [n for n, m in FORMATS.items() if getattr(m, "CUSTOM_ROTATION", False)]
+            raise InputError(f"--custom-rotation: jaxcal writes no custom orientation for {fmt} (only for "
+                             f"{', '.join(have)})")
+        if not isinstance(cal, Compass):
+            raise InputError("--custom-rotation needs a compass calibration (jaxcal compass --json): it writes the "
+                             "rotation to the body frame, which a sensor calibration does not know")
     if isinstance(cal, Compass):
-        if not target.COMPASS:
-            raise InputError(f"{fmt} holds one sensor's calibration and cannot represent a compass (the rotation "
-                             f"between the triads and to the body); use --format c, fusion or json")
         if units is not None or sensor is not None:
             raise InputError("--units/--sensor apply to a sensor calibration, not a compass")
     else:
         cal = resolve(cal, units, sensor, need_units=False)
-    out = target.export(cal, instance=inst, inclination=inclination)
+    options = {"custom_rotation": True} if custom_rotation else {}
+    out = target.export(cal, instance=inst, inclination=inclination, **options)
     warnings = _warnings(cal)
     if warnings:
         out = dataclasses.replace(out, notes=out.notes + warnings)

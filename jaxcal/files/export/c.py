@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._common import Compass, compass_losses
+from ._common import Compass
+from ._compass import compass_losses
 from ._result import Export
 
 NAME = "c"
 DESCRIPTION = "C header: static const float bias and matrix, and a static inline apply function"
 INSTANCES = ()
-COMPASS = True
 
 
 def _f(v) -> str:

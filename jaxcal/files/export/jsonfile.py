@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import json
 
-from ._common import Compass, compass_losses
+from ._common import Compass
+from ._compass import compass_losses
 from ._result import Export
 
 NAME = "json"
 DESCRIPTION = "JSON: bias, matrix and units (y = matrix * (raw - bias)), with the source record"
 INSTANCES = ()
-COMPASS = True
 EXPORT_FORMAT = "jaxcal.export"
 
 

@@ -25,28 +25,47 @@ newest `Magnetometer::ParametersLoad` stops at the first vector not taken (`set_
 set_scale(...) && set_offdiagonal(...)`). After a reboot the values in use are offset 0,
 scale 1, off-diagonal 0: a calibration within 0.01 of those is not applied. The export
 reports what that can cost (worst case over those versions) as a loss.
+
+A compass calibration gives both sensors (CAL_MAGn_* and CAL_ACCn_*, one slot number) in the
+compass JSON's body frame, written for `_rotation` = identity (CAL_MAGn_ROT 0 for an external
+magnetometer, SENS_BOARD_ROT 0 and SENS_BOARD_{X,Y,Z}_OFF 0): the magnetometer's symmetric
+matrix gets P of N = B · R · T·SF = U P and drops U; the accelerometer drops B and T. PX4's
+custom Euler rotation of an external magnetometer (CAL_MAGn_ROT = 100 with CAL_MAGn_ROLL/
+PITCH/YAW in v1.14-v1.15, SENS_MAGn_* in src/lib/sensor/configuration/ after; `_rotation =
+Dcmf(GetSensorLevelAdjustment()) * Dcmf(euler)`, applied after the scale) could carry U
+exactly; it is not written (see docs/export.md).
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
 from ._common import (
     STANDARD_G,
+    Compass,
     Sensor,
     diagonal_part,
+    factor,
     heading_error_deg,
     inclination_of,
     resolve,
     symmetric_part,
     vector_error,
 )
+from ._compass import (
+    body_rotation_loss,
+    combined_loss,
+    compass_losses,
+    inclination,
+    triad_in,
+)
 from ._result import Export, Loss
 
 NAME = "px4"
 DESCRIPTION = "PX4 parameters (QGroundControl .params file)"
 INSTANCES = (0, 1, 2, 3)
-COMPASS = False
 MAV_PARAM_TYPE_REAL32 = 9
 #: PX4 takes a calibration parameter vector only when it moves by more than this (norm).
 LOAD_THRESHOLD = 0.01
@@ -60,35 +79,85 @@ def names(sensor: str, instance: int) -> dict:
     return out
 
 
-def export(cal: Sensor, *, instance: int, inclination=None) -> Export:
+MAG_NOTE = ("CAL_MAG_*OFF in gauss, subtracted (= bias); scale matrix [[XSCALE, XODIAG, YODIAG], "
+            "[XODIAG, YSCALE, ZODIAG], [YODIAG, ZODIAG, ZSCALE]]")
+ACC_NOTE = f"CAL_ACC_*OFF in m/s^2 (g = {STANDARD_G}), subtracted (= bias); then *SCALE per axis"
+
+
+def _put(values: dict, nm: dict, off, s) -> None:
+    """Offsets and the symmetric matrix `s` (magnetometer) or per-axis scales `s` (accelerometer)."""
+    values.update(zip(nm["off"], off))
+    if "odiag" in nm:
+        values.update(zip(nm["scale"], np.diag(s)))
+        values.update(zip(nm["odiag"], (s[0, 1], s[0, 2], s[1, 2])))
+    else:
+        values.update(zip(nm["scale"], s))
+
+
+def export(cal, *, instance: int, inclination=None) -> Export:
+    if isinstance(cal, Compass):
+        return _export_compass(cal, instance, inclination)
     cal = resolve(cal, need_units=True)
-    values, notes = {}, []
+    values = {}
     nm = names(cal.sensor, instance)
     if cal.sensor == "mag":
         cal = cal.in_units("gauss")
         s, losses = symmetric_part(cal, inclination)
-        diag = [s[k, k] for k in range(3)]
-        notes.append("CAL_MAG_*OFF in gauss, subtracted (= bias); scale matrix [[XSCALE, XODIAG, YODIAG], "
-                     "[XODIAG, YSCALE, ZODIAG], [YODIAG, ZODIAG, ZSCALE]]")
+        notes = [MAG_NOTE]
     else:
         cal = cal.in_units("m/s^2")
-        diag, losses = diagonal_part(cal, inclination)
-        notes.append(f"CAL_ACC_*OFF in m/s^2 (g = {STANDARD_G}), subtracted (= bias); then *SCALE per axis")
-    for k in range(3):
-        values[nm["off"][k]] = cal.bias[k]
-    for k in range(3):
-        values[nm["scale"][k]] = diag[k]
-    if cal.sensor == "mag":
-        for k, (i, j) in enumerate(((0, 1), (0, 2), (1, 2))):
-            values[nm["odiag"][k]] = s[i, j]
+        s, losses = diagonal_part(cal, inclination)
+        notes = [ACC_NOTE]
+    _put(values, nm, cal.bias, s)
     losses = list(losses) + load_losses(cal, values, nm, inclination)
-    lines = ["# Onboard parameters for Vehicle 1", "#",
-             f"# jaxcal export: {cal.sensor} calibration, PX4 calibration slot {instance}"]
+    return _result(f"{cal.sensor} calibration, PX4 calibration slot {instance}", notes, losses, values)
+
+
+def _export_compass(cal: Compass, instance: int, given) -> Export:
+    acc, mag = triad_in(cal, "acc", "m/s^2", "PX4"), triad_in(cal, "mag", "gauss", "PX4")
+    inc = inclination(cal, given)
+    mn, an = names("mag", instance), names("acc", instance)
+    values = {}
+    s, losses = symmetric_part(mag, inc, to_body=cal.body @ cal.mag_to_acc, name="body·mag_to_acc·T·SF")
+    _put(values, mn, mag.bias, s)
+    d, lost = diagonal_part(acc, inc, to_body=cal.body)
+    _put(values, an, acc.bias, d)
+    losses += body_rotation_loss(cal, inc, "PX4") + lost
+    losses += [dataclasses.replace(l, text=f"{which}: {l.text}") for which, s_, nm in
+               (("magnetometer", mag, mn), ("accelerometer", acc, an)) for l in load_losses(s_, values, nm, inc)]
+    losses += compass_losses(cal, given)
+    if losses:
+        fw, _ = loaded(values, mn)
+        fw, _ = loaded(fw, an)
+        k_m, k_a = factor(cal.mag.units, "gauss"), factor(cal.acc.units, "m/s^2")
+        losses.append(combined_loss(cal, lambda raw: correct(fw, an, raw * k_a) / k_a,
+                                    lambda raw: correct(fw, mn, raw * k_m) / k_m, inc, "PX4"))
+    notes = [MAG_NOTE, ACC_NOTE, ("both sensors in the compass's body frame, written for PX4's rotation none: "
+             "CAL_MAGn_ROT 0 (an external magnetometer), SENS_BOARD_ROT 0, SENS_BOARD_X/Y/Z_OFF 0")]
+    return _result(f"compass calibration (both sensors, body frame), PX4 calibration slot {instance}", notes, losses,
+                   values)
+
+
+def _result(what, notes, losses, values) -> Export:
+    lines = ["# Onboard parameters for Vehicle 1", "#", f"# jaxcal export: {what}"]
     lines += [f"# {n}" for n in notes]
     lines += [f"# DROPPED: {l.text}" for l in losses] or ["# exact: PX4 applies this calibration as fitted"]
     lines += ["#", "# Vehicle-Id Component-Id Name Value Type"]
     lines += [f"1\t1\t{k}\t{float(v):.9g}\t{MAV_PARAM_TYPE_REAL32}" for k, v in values.items()]
     return Export(NAME, "\n".join(lines) + "\n", {k: float(v) for k, v in values.items()}, tuple(losses), tuple(notes))
+
+
+def correct(values: dict, nm: dict, raw):
+    """`Correct` with these values and `_rotation` = identity: S (raw − off), S the
+    symmetric matrix (magnetometer) or diag(scales) (accelerometer)."""
+    off = np.array([values[n] for n in nm["off"]])
+    d = [values[n] for n in nm["scale"]]
+    if "odiag" in nm:
+        xy, xz, yz = (values[n] for n in nm["odiag"])
+        s = np.array([[d[0], xy, xz], [xy, d[1], yz], [xz, yz, d[2]]])
+    else:
+        s = np.diag(d)
+    return (np.asarray(raw, dtype=float) - off) @ s.T
 
 
 def loaded(values: dict, nm: dict, threshold: float = LOAD_THRESHOLD) -> tuple[dict, list[str]]:
@@ -115,18 +184,10 @@ def load_losses(cal: Sensor, values: dict, nm: dict, inclination) -> list:
     fw, skipped = loaded(values, nm)
     if not skipped:
         return []
-    off = np.array([fw[n] for n in nm["off"]])
-    if cal.sensor == "mag":
-        d = [fw[n] for n in nm["scale"]]
-        xy, xz, yz = (fw[n] for n in nm["odiag"])
-        s = np.array([[d[0], xy, xz], [xy, d[1], yz], [xz, yz, d[2]]])
-    else:
-        s = np.diag([fw[n] for n in nm["scale"]])
     m_inv, ref = np.linalg.inv(cal.matrix), cal.reference
 
     def firmware(v):  # true calibrated vectors (|v| = 1: the reference) -> what PX4 gives
-        raw = (ref * v) @ m_inv.T + cal.bias
-        return (raw - off) @ s.T / ref
+        return correct(fw, nm, (ref * v) @ m_inv.T + cal.bias) / ref
 
     devs = {"OFF": (nm["off"], 0.0), "SCALE": (nm["scale"], 1.0), "ODIAG": (nm.get("odiag"), 0.0)}
     unit = "gauss" if cal.sensor == "mag" else "m/s^2"
