@@ -33,7 +33,8 @@ matrix gets P of N = B · R · T·SF = U P and drops U; the accelerometer drops 
 custom Euler rotation of an external magnetometer (CAL_MAGn_ROT = 100 with CAL_MAGn_ROLL/
 PITCH/YAW in v1.14-v1.15, SENS_MAGn_* in src/lib/sensor/configuration/ after; `_rotation =
 Dcmf(GetSensorLevelAdjustment()) * Dcmf(euler)`, applied after the scale) could carry U
-exactly; it is not written (see docs/export.md).
+exactly, and the level adjustment SENS_BOARD_{X,Y,Z}_OFF (an Euler rotation of every sensor)
+B; neither is written (docs/export.md says why).
 """
 
 from __future__ import annotations
