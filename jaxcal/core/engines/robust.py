@@ -14,9 +14,10 @@ residuals, `problem.Problem`) from the previous fit.
   redescending, an outlier loses its pull.
 
 First, the outliers are searched as least trimmed squares: the `max_outliers` positions
-whose removal lowers the studentised cost most — every subset of that size when there are
-at most `EXHAUSTIVE_MAX_SUBSETS` (1 330 for 21 positions), else a greedy backward
-elimination — refitted from the plain fit. A greedy search lets three 10–50 σ outliers
+whose removal lowers the studentised cost most. With at most `EXHAUSTIVE_MAX_SUBSETS`
+subsets (1 330 for 21 positions) every one is ranked by its first-order cost drop about the
+plain fit (`trimmed_cost_drop`, the hat-matrix formula) and the `REFIT_SUBSETS` best are
+refitted; else a greedy backward elimination. A greedy search lets three 10–50 σ outliers
 mask each other (it removed clean positions first in 5 % of such units,
 benchmarks/robust.py); the exhaustive one does not. Then every removed position whose
 prediction residual at that fit is within `REJECT_K` studentised sds returns, all at once
@@ -39,7 +40,6 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .. import _linalg, model
 from .. import problem as pb
@@ -59,9 +59,12 @@ def _sd_factor(vector, y):
 #: of clean units exactly the plain fit and finds the 10–50 σ outliers; 5 lets more
 #: high-leverage outliers back (93.7 % of displaced units within 3 CRB sd against 95.3 %).
 REJECT_K = 4.5
-#: The search refits once per candidate subset: every subset of `max_outliers` positions up
-#: to this many subsets (21 positions: 1 330; 36: 7 140), else greedily ...
+#: The search ranks every subset of `max_outliers` positions up to this many subsets (21
+#: positions: 1 330; 36: 7 140), else it eliminates greedily (one refit per row and step) ...
 EXHAUSTIVE_MAX_SUBSETS = 8000
+#: Of the subsets ranked by their first-order cost drop (`trimmed_cost_drop`), this many
+#: are refitted exactly.
+REFIT_SUBSETS = 16
 #: ... and only up to this many rows at all (above it, only the IRLS rounds: an outlier
 #: among thousands of rows pulls the fit little).
 ELIMINATE_MAX_ROWS = 128
@@ -69,15 +72,12 @@ ELIMINATE_MAX_ROWS = 128
 MAD_TO_SD = 1.4826
 
 
-def standardised_residuals(vector, y, reference, mask, w=None, scale="mad"):
-    """Studentised residuals rᵢ / (2|Mᵀŷᵢ| · s · √(1 − hᵢ)) (masked rows 0) and the robust
-    per-axis noise sd s: hᵢ is the leverage of position i in the (weighted, `w`) fit — with
-    9 parameters and 21 positions it averages 0.43, so a raw residual hides half of an
-    outlier — and s is 1.4826 × the median absolute studentised residual (which outliers
-    do not inflate). All written out (`_linalg`): no LAPACK call per unit under vmap."""
+def _residuals_and_hat(vector, y, reference, mask, w):
+    """The residuals rᵢ / (2|Mᵀŷᵢ|) at `vector` (masked rows 0) and X (9, m) = L⁻¹ Jᵀ with
+    L Lᵀ = Jᵀ W J (J: their Jacobian in normalised parameters), so that the hat matrix of the
+    weighted fit is √W Xᵀ X √W: hᵢⱼ = Jᵢ (JᵀWJ)⁻¹ Jⱼᵀ = Xᵢ·Xⱼ."""
     from ..diagnostics import residual_sd_factor
 
-    w = mask.astype(y.dtype) if w is None else jnp.where(mask, w, 0.0)
     f = residual_sd_factor(vector, y)
     ys = jnp.where(mask[:, None], y, 0.0)
 
@@ -88,7 +88,34 @@ def standardised_residuals(vector, y, reference, mask, w=None, scale="mad"):
     r = jnp.where(mask, res(u), 0.0)
     J = jnp.where(mask[:, None], jax.jacfwd(res)(u), 0.0)
     L = _linalg.cholesky(_linalg.gram(J * jnp.sqrt(w)[:, None]))
-    X = _linalg.solve_lower(L, J.T)  # (9, m): hᵢ = wᵢ |L⁻¹ Jᵢᵀ|²
+    return r, _linalg.solve_lower(L, J.T)
+
+
+def trimmed_cost_drop(vector, y, reference, mask, subsets):
+    """For each row of `subsets` (n, k) of position indices, how much the least-squares cost
+    Σ rᵢ² falls when those positions are left out, to first order about the fit at `vector`:
+    r_Sᵀ (I − H_SS)⁻¹ r_S (H the hat matrix; exact for a linear model). −inf where leaving
+    them out leaves the fit undetermined (I − H_SS singular)."""
+    r, X = _residuals_and_hat(vector, y, reference, mask, mask.astype(y.dtype))
+
+    def drop(idx):
+        XS = X[:, idx]
+        A = jnp.eye(idx.shape[0], dtype=y.dtype) - XS.T @ XS
+        z = _linalg.solve_lower(_linalg.cholesky(A), r[idx])
+        d = jnp.sum(z * z)
+        return jnp.where(jnp.isfinite(d), d, -jnp.inf)
+
+    return jax.vmap(drop)(subsets)
+
+
+def standardised_residuals(vector, y, reference, mask, w=None, scale="mad"):
+    """Studentised residuals rᵢ / (2|Mᵀŷᵢ| · s · √(1 − hᵢ)) (masked rows 0) and the robust
+    per-axis noise sd s: hᵢ is the leverage of position i in the (weighted, `w`) fit — with
+    9 parameters and 21 positions it averages 0.43, so a raw residual hides half of an
+    outlier — and s is 1.4826 × the median absolute studentised residual (which outliers
+    do not inflate). All written out (`_linalg`): no LAPACK call per unit under vmap."""
+    w = mask.astype(y.dtype) if w is None else jnp.where(mask, w, 0.0)
+    r, X = _residuals_and_hat(vector, y, reference, mask, w)
     h = jnp.sum(X * X, axis=0)  # Jᵢ (JᵀWJ)⁻¹ Jᵢᵀ
     # A position in the fit: var rᵢ = 1 − wᵢhᵢ; one left out (w = 0): a prediction, 1 + hᵢ.
     v = jnp.where(w > 0, jnp.clip(1.0 - w * h, 1e-6, 1.0), 1.0 + h)
@@ -189,10 +216,13 @@ class Robust(AbstractEngine):
 
         w, v = real, first.vector
         if k and math.comb(m, k) <= EXHAUSTIVE_MAX_SUBSETS:
-            out = np.ones((math.comb(m, k), m))
-            for row, idx in enumerate(itertools.combinations(range(m), k)):
-                out[row, list(idx)] = 0.0
-            w, v = best(real[None, :] * jnp.asarray(out, dtype=y.dtype), v)
+            # Every subset ranked by its first-order cost drop; the `REFIT_SUBSETS` best
+            # are refitted, and the lowest cost of those wins.
+            subsets = jnp.asarray(list(itertools.combinations(range(m), k)), dtype=jnp.int32)
+            drop = trimmed_cost_drop(v, y, ref, mask, subsets)
+            top = subsets[jax.lax.top_k(drop, min(REFIT_SUBSETS, subsets.shape[0]))[1]]
+            cand = real[None, :] * jnp.ones((top.shape[0], m), y.dtype).at[jnp.arange(top.shape[0])[:, None], top].set(0.0)
+            w, v = best(cand, v)
         else:
             for _ in range(k):
                 w, v = best(w[None, :] * (1.0 - jnp.eye(m, dtype=y.dtype)), v)
