@@ -1,5 +1,6 @@
-"""The CLI's executable cache (`jaxcal._aot`): a warm call loads the compiled program from
-its file and gives the same numbers; a damaged file is compiled afresh and replaced."""
+"""The CLI's export cache (`jaxcal._aot`): a warm call loads the exported program from its
+file (the function is not traced again) and gives the same numbers; a damaged file is
+exported afresh and replaced."""
 
 from __future__ import annotations
 
@@ -17,10 +18,8 @@ from jaxcal import _aot
 def cache(tmp_path):
     before = _aot._DIR
     _aot.activate(str(tmp_path))
-    _aot._LOADED.clear()
-    yield tmp_path / "executables"
+    yield tmp_path / "exported"
     _aot._DIR = before
-    _aot._LOADED.clear()
 
 
 def _program(traces):
@@ -36,7 +35,6 @@ def test_a_warm_call_loads_the_executable_without_tracing(cache):
     traces = []
     first = _aot.call("demo", _program(traces), (x, y))
     assert len(traces) == 1 and len(os.listdir(cache)) == 1
-    _aot._LOADED.clear()  # as a new process would start
     again = []
     second = _aot.call("demo", _program(again), (x, y))
     assert again == []  # loaded from the file: not traced
@@ -52,17 +50,16 @@ def test_a_new_shape_is_a_new_entry(cache):
     assert len(traces) == 2 and len(os.listdir(cache)) == 2
 
 
-def test_a_damaged_file_is_compiled_afresh_and_replaced(cache):
+def test_a_damaged_file_is_exported_afresh_and_replaced(cache):
     x, y = jnp.ones((2, 3)), jnp.arange(3.0)
     _aot.call("demo", _program([]), (x, y))
     (path,) = list(cache.iterdir())
-    path.write_bytes(b"not an executable")
-    _aot._LOADED.clear()
+    path.write_bytes(b"not an exported program")
     traces = []
     out = _aot.call("demo", _program(traces), (x, y))
     assert len(traces) == 1
     np.testing.assert_allclose(np.asarray(out[1]), 3.0)
-    assert path.read_bytes() != b"not an executable"
+    assert path.read_bytes() != b"not an exported program"
 
 
 def test_inactive_cache_is_plain_jit(cache, tmp_path):

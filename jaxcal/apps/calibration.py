@@ -346,7 +346,7 @@ def report(method, reason, converged, vector, coverage_before, coverage_after, c
 #: Row counts up to this are compiled as they are (the paper's 21–36 positions: exactly the
 #: program they always had); above it the rows are padded, masked, to the next power of two,
 #: so that files of different lengths share a compiled program (and the persistent and
-#: executable caches hit): a 12 000- and a 16 000-row log both run the 16 384-row program.
+#: export caches hit): a 12 000- and a 16 000-row log both run the 16 384-row program.
 EXACT_ROWS = 64
 #: Traces of `_core` (each is one compilation): the bucketing test counts them.
 TRACES = [0]
@@ -389,7 +389,7 @@ def _core(engine, has_init, has_intervals):
 
 def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None):
     """Run `_core` on the rows padded to their bucket (`bucket_rows`), through the CLI's
-    executable cache (`_aot`) when that is active. Returns (Solved, summary dict of numpy
+    export cache (`_aot`) when that is active. Returns (Solved, summary dict of numpy
     arrays, identifiability at the start, at the fit, standardised residuals), per real row."""
     static = (engine, init is not None, lo is not None)
     extra = tuple(a for a in (init, lo, hi) if a is not None)
