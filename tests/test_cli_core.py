@@ -494,3 +494,29 @@ def test_swapped_acc_and_mag_columns_are_warned(run_cli, write_columns):
     bad = write_columns("swapped.csv", cols)
     code, _, err = run_cli("calibrate", bad, "--sensor", "acc", "--reference", 1000)
     assert "angle between gravity and the field varies by" in err and "swapped" in err, err
+
+
+def test_a_position_whose_field_is_bent_is_flagged_by_its_field_gravity_angle(run_cli, write_columns, tmp_path):
+    """Iron near one position of a paired file turns the field there without changing its
+    norm: the norm test cannot see it; the field–gravity angle flags that one position (in
+    the warning, the summary and the JSON), and the sound file flags none."""
+    sim = simulator.simulate(preset="adis16405-table1", sensor="both", protocol="paper", seed=1)
+    cols = {f"{s}_{a}": getattr(sim, s)[:, i].copy() for s in ("acc", "mag") for i, a in enumerate("xyz")}
+    good = write_columns("good.csv", cols)
+    code, out, err = run_cli("calibrate", good, "--sensor", "mag", "--reference", 481.25, "--json", tmp_path / "g.json")
+    assert code == 0 and "field–gravity angle" not in err + out, err
+    assert json.loads((tmp_path / "g.json").read_text())["diagnostics"]["outliers"] == []
+    m = sim.mag[7]
+    axis = np.cross(m, sim.acc[7])
+    axis /= np.linalg.norm(axis)
+    t = np.radians(3.0)  # Rodrigues: m turned by 3 degrees about an axis normal to it, norm kept
+    bent = m * np.cos(t) + np.cross(axis, m) * np.sin(t)
+    for i, a in enumerate("xyz"):
+        cols[f"mag_{a}"][7] = bent[i]
+    path = write_columns("bent.csv", cols)
+    code, out, err = run_cli("calibrate", path, "--sensor", "mag", "--reference", 481.25, "--json", tmp_path / "b.json")
+    assert code == 0, err
+    assert "1 position(s) with the field–gravity angle off: 7" in err, err
+    assert "outlier: position 7 (field–gravity angle" in out, out
+    flagged = json.loads((tmp_path / "b.json").read_text())["diagnostics"]["outliers"]
+    assert [o["position"] for o in flagged] == [7] and "robust sd" in flagged[0]["reason"]

@@ -66,30 +66,49 @@ def engine_from_args(args):
 
 
 def paired_check(args, pos, res):
-    """On a paired file (acc_* and mag_* columns), the warning of `checks.paired_warning`:
-    this sensor calibrated by `res`, the other by its closed-form ellipsoid fit (enough for
-    the angle between them). None when the file is not paired or the angle is steady."""
+    """On a paired file (acc_* and mag_* columns): the warning of `checks.paired_warning`
+    (None when the angle is steady) and the positions whose field–gravity angle is off
+    (`checks.angle_outliers`), with this sensor calibrated by `res` and the other by its
+    closed-form ellipsoid fit (enough for the angle between them). (None, []) when the file
+    is not paired."""
     import numpy as np
 
-    from ..apps.checks import paired_warning
+    from ..apps.checks import angle_outliers, paired_warning
     from ..core import engines, model
     from ..errors import InputError
     from ..files.io import read_positions
 
     if pos.sensor is None:
-        return None
+        return None, []
     other = "mag" if pos.sensor == "acc" else "acc"
     try:
         o = read_positions(args.file, other, drop_invalid=args.drop_invalid, all_rows=args.all_rows)
     except InputError:
-        return None  # not paired (or the other sensor's rows are not usable): nothing to compare
+        return None, []  # not paired (or the other sensor's rows are not usable): nothing to compare
     if o.xyz.shape != pos.xyz.shape:
-        return None
+        return None, []
     fit = engines.solve("ellipsoid", o.xyz, float(np.median(np.linalg.norm(o.xyz, axis=1))))
     mine = np.asarray(model.apply(res.params, pos.xyz))
     theirs = np.asarray(model.apply(model.from_vector(fit.vector), o.xyz))
     acc, mag = (mine, theirs) if pos.sensor == "acc" else (theirs, mine)
-    return paired_warning(acc, mag)
+    note = paired_warning(acc, mag)
+    # Swapped columns make every angle wrong: then the warning speaks, not a list of positions.
+    return note, ([] if note else angle_outliers(acc, mag))
+
+
+def add_outliers(diagnostics, more):
+    """Merge outlier entries into a calibration's `diagnostics` (a position already listed
+    gets the new reason appended), keeping the list in position order and the note."""
+    from ..apps.calibration import OUTLIER_NOTE
+
+    have = {o["position"]: o for o in diagnostics.get("outliers") or []}
+    for o in more:
+        if o["position"] in have:
+            have[o["position"]] = {**have[o["position"]], "reason": have[o["position"]]["reason"] + "; " + o["reason"]}
+        else:
+            have[o["position"]] = dict(o)
+    diagnostics["outliers"] = [have[k] for k in sorted(have)]
+    diagnostics.setdefault("outlier_note", OUTLIER_NOTE)
 
 
 def parse_reference(args, units):
@@ -149,9 +168,13 @@ def run(args):
                         prior=args.prior, sensor=pos.sensor, robust=args.robust)
     for w in caught:
         print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
-    note = paired_check(args, pos, res)
+    note, bent = paired_check(args, pos, res)
     if note:
         print(f"jaxcal calibrate: warning: {note}", file=sys.stderr)
+    if bent:
+        add_outliers(res.diagnostics, bent)
+        print(f"jaxcal calibrate: warning: {len(bent)} position(s) with the field–gravity angle off: "
+              + "; ".join(f"{o['position']} ({o['reason']})" for o in bent), file=sys.stderr)
     u = pos.units or "units"
     iu = res.input_units or u  # the biases' (input) units; the output is in the reference's
     label = engine.label + (f" (robust {args.robust})" if args.robust else "")

@@ -170,18 +170,49 @@ def coverage_report(counts) -> tuple[bool, str]:
 DIP_SPREAD_LIMIT_DEG = 3.0
 
 
+def _gravity_field_angles(acc, mag):
+    """The angle (degrees) between the field and the horizontal plane — gravity (−acc) and
+    the field — per row of calibrated paired readings (NaN where a row is not finite)."""
+    acc = np.asarray(acc, dtype=float)
+    mag = np.asarray(mag, dtype=float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        down = -acc / np.linalg.norm(acc, axis=1, keepdims=True)
+        s = np.sum(down * mag, axis=1) / np.linalg.norm(mag, axis=1)
+    return np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
+
+
 def dip_spread_deg(acc, mag) -> float:
     """The sd (degrees) over rows of the angle between gravity (−acc) and the field, of
     calibrated readings (NaN with fewer than 5 finite rows)."""
-    acc = np.asarray(acc, dtype=float)
-    mag = np.asarray(mag, dtype=float)
-    ok = np.all(np.isfinite(acc), axis=1) & np.all(np.isfinite(mag), axis=1)
-    acc, mag = acc[ok], mag[ok]
-    if len(mag) < 5:
-        return float("nan")
-    down = -acc / np.linalg.norm(acc, axis=1, keepdims=True)
-    s = np.sum(down * mag, axis=1) / np.linalg.norm(mag, axis=1)
-    return float(np.std(np.degrees(np.arcsin(np.clip(s, -1.0, 1.0))), ddof=1))
+    a = _gravity_field_angles(acc, mag)
+    a = a[np.isfinite(a)]
+    return float(np.std(a, ddof=1)) if len(a) >= 5 else float("nan")
+
+
+#: A position of a paired file whose field–gravity angle is off the session's median by
+#: more than this many robust sds (1.4826 × the median absolute deviation) is an outlier: a
+#: field bent by iron near that one position, which its norm need not show ...
+ANGLE_OUTLIER_K = 4.0
+#: ... the robust sd floored at this (degrees), so that the near-perfect positions of a
+#: simulation do not flag a few hundredths of a degree (a sound session's sd: 0.1–0.6°).
+ANGLE_SD_FLOOR_DEG = 0.05
+
+
+def angle_outliers(acc, mag, k: float = ANGLE_OUTLIER_K) -> list[dict]:
+    """The rows of calibrated paired readings whose field–gravity angle is off the median
+    by more than `k` robust sds, as `{"position": row, "reason": ...}` (the calibration
+    JSON's `diagnostics.outliers` entries); none with fewer than 5 finite rows."""
+    a = _gravity_field_angles(acc, mag)
+    ok = np.isfinite(a)
+    if ok.sum() < 5:
+        return []
+    med = float(np.median(a[ok]))
+    sd = max(1.4826 * float(np.median(np.abs(a[ok] - med))), ANGLE_SD_FLOOR_DEG)
+    out = []
+    for i in np.flatnonzero(ok & (np.abs(a - med) > k * sd)):
+        out.append({"position": int(i), "reason": f"field–gravity angle {a[i]:.2f}° against the session's "
+                    f"{med:.2f}°: off by {abs(a[i] - med) / sd:.1f} robust sd (iron near this position?)"})
+    return out
 
 
 def paired_warning(acc, mag) -> str | None:
