@@ -98,3 +98,17 @@ def test_cli_robust_prints_the_outliers(write_columns, run_cli, tmp_path):
     assert code == 0 and "robust cauchy" in stdout and stdout.count("outlier: position") == 3
     rec = json.loads(out.read_text())
     assert [o["position"] for o in rec["diagnostics"]["outliers"]] == [3, 9, 15]
+
+
+def test_the_noise_and_crb_of_a_robust_fit_are_those_of_the_positions_it_kept():
+    """The outliers a robust fit rejects do not inflate its noise estimate or its CRB: both
+    are computed on the positions kept (the plain fit's estimate is several times the truth)."""
+    sim, y = _displaced()
+    plain = _quiet(jaxcal.calibrate, y, FIELD)
+    rob = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
+    kept = _quiet(jaxcal.calibrate, np.delete(y, [3, 9, 15], axis=0), FIELD)
+    assert plain.noise_sd > 3 * POS_SD
+    assert rob.noise_sd == pytest.approx(kept.noise_sd, rel=1e-6) and rob.noise_sd < 1.6 * POS_SD
+    for k, sd in kept.crb_sd.items():
+        assert rob.crb_sd[k] == pytest.approx(sd, rel=1e-6)
+    assert len(rob.residuals) == 21  # σ, RMSE and the residuals stay those of every position

@@ -186,6 +186,12 @@ class Robust(AbstractEngine):
         return self.inner.reason(status)
 
     def run(self, y, problem, init, intervals) -> Solved:
+        return self.run_kept(y, problem, init, intervals)[0]
+
+    def run_kept(self, y, problem, init, intervals) -> tuple[Solved, jax.Array]:
+        """`run`, and the mask of the positions the fit kept (the problem's mask less the
+        rejected outliers): what the noise estimate and the CRB of a robust fit are
+        computed on."""
         mask = problem.mask
         ref = problem.reference
         first = self.inner.run(y, problem, init, intervals)
@@ -257,6 +263,6 @@ class Robust(AbstractEngine):
         # No position rejected: no outlier, and the answer is the plain fit, bit for bit.
         clean = ~jnp.any(rejected)
         return jax.tree.map(lambda a, b: jnp.where(clean, a, b), first,
-                            sol._replace(iterations=first.iterations + sol.iterations))
+                            sol._replace(iterations=first.iterations + sol.iterations)), mask & ~rejected
 
 
