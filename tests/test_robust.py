@@ -112,3 +112,12 @@ def test_the_noise_and_crb_of_a_robust_fit_are_those_of_the_positions_it_kept():
     for k, sd in kept.crb_sd.items():
         assert rob.crb_sd[k] == pytest.approx(sd, rel=1e-6)
     assert len(rob.residuals) == 21  # σ, RMSE and the residuals stay those of every position
+
+
+def test_the_batch_reports_the_noise_of_the_kept_positions_too():
+    from jaxcal.apps.batch import calibrate_batch
+
+    _, y = _displaced()
+    r = calibrate_batch([y], FIELD, method=engines.Robust())
+    single = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
+    assert float(r.noise_sd[0]) == pytest.approx(single.noise_sd, rel=1e-9)

@@ -27,7 +27,7 @@ from ..core import diagnostics as dg
 from ..core import engines, model
 from ..core import problem as pb
 from ..core import status as st
-from ..core.engines import Robust, Solved, ThinShell
+from ..core.engines import Solved, ThinShell
 from ..core.engines import robust as _robust
 from ..errors import InputError
 from ..files.io import calibration_record
@@ -370,18 +370,8 @@ def _core(engine, has_init, has_intervals):
         i = next(it) if has_init else None
         lo, hi = (next(it), next(it)) if has_intervals else (None, None)
         problem = pb.compress(y, reference, mask)  # shared by the solve and the summary
-        intervals = None if lo is None else (lo, hi)
-        if isinstance(engine, Robust):
-            out, kept = engine.run_kept(y, problem, i, intervals)
-        else:
-            out = engines.solve(engine, y, reference, mask=mask, init=i, problem=problem, intervals=intervals)
-        sm = dg.summary(out.vector, y, reference, mask, noise_sd, problem)
-        if isinstance(engine, Robust):
-            # The noise estimate, the CRB and the conditioning of a robust fit are those of
-            # the positions it kept (its rejected outliers would inflate the noise); σ, RMSE
-            # and the residuals stay those of every position.
-            on_kept = dg.summary(out.vector, y, reference, kept, noise_sd, pb.compress(y, reference, kept))
-            sm.update({k: on_kept[k] for k in ("noise_sd_estimate", "noise_sd", "crb_sd", "condition_number")})
+        out, sm = _robust.solve_and_summarise(engine, y, reference, mask, noise_sd, problem, i,
+                                              None if lo is None else (lo, hi))
         # Identifiability (issue 14) at the start and at the fit: CRB sd / plausible range.
         radius = pb.sphere_fit(y, mask)[1]
         v0 = pb.initial_vector(y, reference, mask, problem)

@@ -10,9 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ...core import diagnostics as dg
-from ...core import engines, model
+from ...core import model
 from ...core import problem as pb
-from ...core.engines import AbstractEngine
+from ...core.engines import AbstractEngine, robust
 from ...core.model import MIN_POSITIONS
 from ..checks import sphere_fits
 from .result import BIT
@@ -88,8 +88,7 @@ def _unit(y, mask, reference, noise_sd, med, radius=None, *, engine, drop_invali
     ys = jnp.where(refused, fill, y0)
     ms = use | refused
     problem = pb.compress(ys, ref, ms)
-    sol = engines.solve(engine, ys, ref, mask=ms, problem=problem)
-    sm = dg.summary(sol.vector, ys, ref, ms, noise_sd, problem)
+    sol, sm = robust.solve_and_summarise(engine, ys, ref, ms, noise_sd, problem)
     # Identifiability and plausibility at the fit, as calibrate's checks.check_identifiable.
     centre, rad = pb.sphere_fit(ys, ms)
     v0 = pb.initial_vector(ys, ref, ms, problem)

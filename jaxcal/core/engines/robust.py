@@ -266,3 +266,24 @@ class Robust(AbstractEngine):
                             sol._replace(iterations=first.iterations + sol.iterations)), mask & ~rejected
 
 
+
+
+#: The summary entries of a robust fit taken from the positions it kept.
+KEPT_SUMMARY_KEYS = ("noise_sd_estimate", "noise_sd", "crb_sd", "condition_number")
+
+
+def solve_and_summarise(engine, y, reference, mask, noise_sd, problem, init=None, intervals=None):
+    """`solve(engine, ...)` and `diagnostics.summary` of its fit, for `calibrate` and the
+    batch alike. For a `Robust` engine the noise estimate, the CRB and the conditioning are
+    those of the positions it kept (its rejected outliers would inflate the noise); σ, RMSE
+    and the residuals stay those of every position."""
+    from ..diagnostics import summary
+    from ._base import solve
+
+    if not isinstance(engine, Robust):
+        out = solve(engine, y, reference, mask=mask, init=init, problem=problem, intervals=intervals)
+        return out, summary(out.vector, y, reference, mask, noise_sd, problem)
+    out, kept = engine.run_kept(y, problem, init, intervals)
+    sm = summary(out.vector, y, reference, mask, noise_sd, problem)
+    on_kept = summary(out.vector, y, reference, kept, noise_sd, pb.compress(y, reference, kept))
+    return out, {**sm, **{k: on_kept[k] for k in KEPT_SUMMARY_KEYS}}
