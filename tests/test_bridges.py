@@ -393,22 +393,14 @@ def test_usb_iss_on_something_that_is_not_a_usb_iss(run_cli, tmp_path):
     assert f"the device on {emu.path} is not a USB-ISS" in err
 
 
-def test_usb_iss_port_vanishes_mid_recording(run_cli, tmp_path):
-    with Emulator("usb-iss", session(), faults=["disconnect@60"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "usb-iss", "--count", 200)
+@pytest.mark.parametrize("bridge, counters", [("usb-iss", "0 retries"), ("ascii", "0 bad lines")])
+def test_port_vanishes_mid_recording(run_cli, tmp_path, bridge, counters):
+    with Emulator(bridge, session(), faults=["disconnect@60"]) as emu:
+        code, out, err, path = _record(run_cli, tmp_path, emu, bridge, "--count", 200)
     assert code == 2
-    assert f"the usb-iss bridge on {emu.path} went away after 60 samples" in err
+    assert f"the {bridge} bridge on {emu.path} went away after 60 samples" in err
     assert_matches_sent(read_record(path), emu.sent[:60])
-    assert "recorded 60 samples" in out
-
-
-def test_ascii_port_vanishes_mid_recording(run_cli, tmp_path):
-    with Emulator("ascii", session(), faults=["disconnect@60"]) as emu:
-        code, out, err, path = _record(run_cli, tmp_path, emu, "ascii", "--count", 200)
-    assert code == 2
-    assert f"the ascii bridge on {emu.path} went away after 60 samples" in err
-    assert_matches_sent(read_record(path), emu.sent[:60])
-    assert len(emu.sent) == 60 and "recorded 60 samples" in out and "0 bad lines" in out
+    assert len(emu.sent) == 60 and "recorded 60 samples" in out and counters in out, out
 
 
 def test_stream_silence_names_bridge_and_port(run_cli, tmp_path):
