@@ -36,47 +36,84 @@ def unit():
     return jnp.asarray(y), v, dvdy
 
 
+#: One jitted fit per engine (value, forward and reverse Jacobians), shared by the tests below
+#: so that each engine compiles once.
+_JITTED = {}
+
+
+def _jitted(name):
+    if name not in _JITTED:
+        engine = OPTIMUM_ENGINES[name]
+        f = jax.jit(lambda yy, r: jaxcal.fit(yy, r, engine).vector)
+        _JITTED[name] = (f, jax.jit(jax.jacfwd(f, argnums=(0, 1))), jax.jit(jax.jacrev(f)))
+    return _JITTED[name]
+
+
 @pytest.mark.parametrize("name", list(OPTIMUM_ENGINES))
 def test_the_derivative_is_the_implicit_function_derivative(unit, name):
     y, v_ref, dvdy = unit
-    engine = OPTIMUM_ENGINES[name]
-    f = jax.jit(lambda yy: jaxcal.fit(yy, REF, engine).vector)
-    np.testing.assert_allclose(np.asarray(f(y)), v_ref, rtol=1e-7, atol=1e-9)
-    J = np.asarray(jax.jacfwd(f)(y))
+    f, jf, jr = _jitted(name)
+    np.testing.assert_allclose(np.asarray(f(y, REF)), v_ref, rtol=1e-7, atol=1e-9)
     scale = np.abs(dvdy).max(axis=(1, 2), keepdims=True)
+    J = np.asarray(jf(y, REF)[0])
     assert np.max(np.abs(J - dvdy) / scale) < 1e-6
+    # reverse mode (the tangent rule transposed) is the same derivative
+    assert np.max(np.abs(np.asarray(jr(y, REF)) - J) / scale) < 1e-12
 
 
-def test_reverse_mode_equals_forward_mode(unit):
-    y, _, dvdy = unit
-    f = jax.jit(lambda yy: jaxcal.fit(yy, REF).vector)
-    Jf, Jr = np.asarray(jax.jacfwd(f)(y)), np.asarray(jax.jacrev(f)(y))
-    assert np.max(np.abs(Jr - Jf) / np.abs(dvdy).max(axis=(1, 2), keepdims=True)) < 1e-12
-
-
-def test_the_derivative_matches_finite_differences(unit):
+@pytest.mark.parametrize("name", list(OPTIMUM_ENGINES))
+def test_the_derivative_matches_finite_differences(unit, name):
+    """Central differences of the fitted vector (h = 0.01 mg, well inside the noise) against
+    the derivative, for readings and the reference. Within 5e-5 of each parameter's largest
+    entry: the BFGS engines stop less precisely than the others, and their stopping noise
+    over 2h is what the differences carry (the others agree to ~1e-9)."""
     y, _, _ = unit
-    f = jax.jit(lambda yy, r: jaxcal.fit(yy, r).vector)
-    J = np.asarray(jax.jacfwd(f)(y, REF))
-    dref = np.asarray(jax.jacfwd(f, argnums=1)(y, REF))
+    f, jf, _ = _jitted(name)
+    J, dref = (np.asarray(x) for x in jf(y, REF))
+    scale = np.abs(J).max(axis=(1, 2))
     rng = np.random.default_rng(0)
     for _ in range(3):
         i, k = rng.integers(len(y)), rng.integers(3)
         h = np.zeros(y.shape)
-        h[i, k] = 1e-3
-        fd = (np.asarray(f(y + h, REF)) - np.asarray(f(y - h, REF))) / 2e-3
-        np.testing.assert_allclose(J[:, i, k], fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
-    fd = (np.asarray(f(y, REF + 0.01)) - np.asarray(f(y, REF - 0.01))) / 0.02
-    np.testing.assert_allclose(dref, fd, rtol=1e-5, atol=1e-12)
+        h[i, k] = 1e-2
+        fd = (np.asarray(f(y + h, REF)) - np.asarray(f(y - h, REF))) / 2e-2
+        assert np.max(np.abs(J[:, i, k] - fd) / scale) < 5e-5, (i, k)
+    fd = (np.asarray(f(y, REF + 10.0)) - np.asarray(f(y, REF - 10.0))) / 20.0  # sf is linear in |y|: no truncation
+    np.testing.assert_allclose(dref, fd, rtol=1e-5, atol=5e-5 * np.abs(dref).max())
+    # sf ∝ |y| and the angles and biases do not depend on it: the exact answer
+    v = np.asarray(f(y, REF))
+    np.testing.assert_allclose(dref[3:6], v[3:6] / REF, rtol=1e-6)
 
 
-def test_fit_vmaps_and_jits_with_its_gradient(unit):
+@pytest.mark.parametrize("name", list(OPTIMUM_ENGINES))
+def test_fit_vmaps_and_jits_with_its_gradient(unit, name):
     y, _, _ = unit
+    engine = OPTIMUM_ENGINES[name]
     ys = jnp.stack([y, y * 1.001 + 0.5])
-    grad = jax.grad(lambda yy: jaxcal.fit(yy, REF).vector[3])
-    g = jax.jit(jax.vmap(grad))(ys)
-    g0 = jax.jit(grad)(ys[1])
-    np.testing.assert_allclose(np.asarray(g[1]), np.asarray(g0), rtol=1e-10, atol=1e-15)
+    grad = jax.grad(lambda yy: jaxcal.fit(yy, REF, engine).vector[3])
+    g = np.asarray(jax.jit(jax.vmap(grad))(ys))
+    _, jf, _ = _jitted(name)
+    np.testing.assert_allclose(g[0], np.asarray(jf(ys[0], REF)[0])[3], rtol=1e-8, atol=1e-14)
+    np.testing.assert_allclose(g[1], np.asarray(jf(ys[1], REF)[0])[3], rtol=1e-8, atol=1e-14)
+
+
+def test_second_derivatives_are_the_derivatives_of_the_first(unit):
+    """Differentiated twice (a Hessian; a gradient of a sensitivity), the optimum moves with
+    the data through the same rule. Known answer: sf is proportional to |y|, so its second
+    derivative in the reference is 0 (the rule once took the optimum as a constant of the
+    data: -2e-6 here, and 20 % off in the readings)."""
+    y, _, _ = unit
+    sf = lambda r: jaxcal.fit(y, r).vector[3]
+    d1, d2 = jax.jit(jax.grad(sf)), jax.jit(jax.grad(jax.grad(sf)))
+    assert abs(float(d2(REF))) < 1e-9 * abs(float(d1(REF))) / REF  # d1/REF: the size of the old error
+    g = jax.grad(lambda a: jaxcal.fit(a, REF).vector[6])
+    hvp = jax.jit(lambda a, e: jax.jvp(g, (a,), (e,))[1])  # a column of the Hessian in the readings
+    g = jax.jit(g)
+    for i, k in ((0, 0), (7, 2)):
+        e = np.zeros(y.shape)
+        e[i, k] = 1e-2
+        fd = (np.asarray(g(y + e)) - np.asarray(g(y - e))) / 2e-2
+        np.testing.assert_allclose(np.asarray(hvp(y, e / 1e-2)), fd, rtol=1e-4, atol=1e-5 * np.abs(fd).max())
 
 
 def test_nan_padding_is_safe_in_reverse_mode(unit):
@@ -91,10 +128,18 @@ def test_nan_padding_is_safe_in_reverse_mode(unit):
         np.testing.assert_allclose(np.asarray(g[: len(y)]), np.asarray(g0), rtol=1e-9, atol=1e-14)
 
 
-def test_an_unconverged_solve_has_a_nan_derivative(unit):
+#: Engines stopped before their optimum: an optimistix solve after one step, the search
+#: after one sweep (the NaN comes from the status, whichever engine set it).
+UNCONVERGED = {"lm": LM(max_steps=1), "thinshell": ThinShell(rounds=1, sweeps=1, faithful_sweeps=1)}
+
+
+@pytest.mark.parametrize("name", list(UNCONVERGED))
+def test_an_unconverged_solve_has_a_nan_derivative(unit, name):
     y, _, _ = unit
-    f = lambda a: jaxcal.fit(a, REF, LM(max_steps=1)).vector[3]
-    assert int(jaxcal.fit(y, REF, LM(max_steps=1)).status) != 0
+    engine = UNCONVERGED[name]
+    f = lambda a: jaxcal.fit(a, REF, engine).vector[3]
+    assert int(jaxcal.fit(y, REF, engine).status) != 0
+    assert np.isfinite(float(f(y)))  # the value is the solver's, as solve gives it
     assert np.all(np.isnan(np.asarray(jax.jit(jax.grad(f))(y))))
     assert np.all(np.isnan(np.asarray(jax.jit(jax.jacfwd(f))(y))))
 

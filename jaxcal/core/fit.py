@@ -23,13 +23,16 @@ reading) and does not depend on how the solver got there. Rules:
   mode stays finite.
 
 Forward and reverse mode both work (`jax.custom_jvp`: the tangent rule is linear, so JAX
-transposes it for `grad`/`jacrev`).
+transposes it for `grad`/`jacrev`), and so do higher derivatives (`jax.hessian`, a gradient
+of a sensitivity): the rule takes the optimum from `fit`'s own traced solve, so the next
+derivative sees u* move with y through the same rule.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import _linalg
 from . import problem as pb
@@ -75,18 +78,19 @@ def fit(positions, reference, engine="lm", *, mask=None) -> Solved:
 
 
 def _implicit(engine, y, reference, mask) -> Solved:
-    def solved(y, reference, mask):
-        return solve(engine, jax.lax.stop_gradient(y), jax.lax.stop_gradient(reference), mask=mask)
-
     @jax.custom_jvp
-    def vector(y, reference, mask):
-        return solved(y, reference, mask).vector
+    def optimum(y, reference, mask):
+        return solve(engine, y, reference, mask=mask)
 
-    @vector.defjvp
+    @optimum.defjvp
     def _jvp(primals, tangents):
         y, reference, mask = primals
         dy, dref, _ = tangents  # the mask's tangent is float0
-        sol = solved(y, reference, mask)
+        # The optimum through `optimum` itself, not a bare solve: differentiated again (a
+        # Hessian, a gradient of a sensitivity), u*(y) moves with y and this rule gives
+        # that motion too; a bare solve here would be a constant to the next derivative,
+        # and every second derivative wrong.
+        sol = optimum(y, reference, mask)
         u = pb.normalise(sol.vector, reference)
         # ∂∇ᵤF/∂(y, |y|) · (dy, d|y|), and H = ∂∇ᵤF/∂u, both at the optimum.
         _, dg = jax.jvp(lambda yy, rr: _gradient(u, yy, rr, mask), (y, reference), (dy, dref))
@@ -97,7 +101,7 @@ def _implicit(engine, y, reference, mask) -> Solved:
         dv = pb.denormalise(du, reference) + u * jax.jvp(pb.param_scale, (reference,), (dref,))[1]
         # NaN as a factor, not a constant: a tangent rule must stay linear, or reverse mode
         # (its transpose) would drop the NaN and give 0.
-        return sol.vector, dv * jnp.where(ok, 1.0, jnp.nan)
+        counts = [np.zeros(jnp.shape(x), dtype=jax.dtypes.float0) for x in sol[1:]]
+        return sol, Solved(dv * jnp.where(ok, 1.0, jnp.nan), *counts)
 
-    sol = solved(y, reference, mask)
-    return sol._replace(vector=vector(y, reference, mask))
+    return optimum(y, reference, mask)
