@@ -11,7 +11,7 @@ from scipy.optimize import least_squares
 
 import jaxcal
 from jaxcal.core import model
-from jaxcal.core.engines import ENGINES, LM, Optimistix, ThinShell
+from jaxcal.core.engines import ENGINES, LM, Optimistix, Robust, ThinShell
 from jaxcal.sim import simulator
 
 REF = 1000.0
@@ -148,6 +148,14 @@ def test_the_faithful_search_refuses_to_be_differentiated(unit):
     y, _, _ = unit
     with pytest.raises(ValueError, match="faithful Thin-Shell search .* no derivative"):
         jax.grad(lambda a: jaxcal.fit(a, REF, ThinShell(mode="faithful")).vector[3])(y)
+
+
+def test_a_robust_fit_refuses_to_be_differentiated(unit):
+    """IRLS is not the least-squares optimum: the implicit derivative of that optimum gave
+    1e-5 for a position the robust fit had rejected (finite differences: 0)."""
+    y, _, _ = unit
+    with pytest.raises(ValueError, match="Robust fit is not the least-squares optimum.*mask="):
+        jaxcal.fit(y, REF, Robust())
 
 
 def test_the_ellipsoid_fit_is_differentiated_as_the_function_it_is(unit):

@@ -14,7 +14,9 @@ which is what a differentiable calibration needs (the sensitivity of the paramet
 reading) and does not depend on how the solver got there. Rules:
 
 * an engine that does not end at an optimum cannot have that derivative: the faithful
-  Thin-Shell search (its intervals close where they close) raises at trace time;
+  Thin-Shell search (its intervals close where they close) and `Robust` (IRLS whose weights
+  and rejections jump with the data; the optimum of a different criterion) raise at trace
+  time;
 * a solve that did not converge has no optimum to differentiate at: its derivative is NaN
   (never an optimum-style derivative at a point that is not an optimum);
 * the closed-form `Ellipsoid` is an ordinary function of the data and is differentiated
@@ -37,7 +39,7 @@ import numpy as np
 from . import _linalg
 from . import problem as pb
 from . import status as st
-from .engines import AbstractEngine, Ellipsoid, Solved, ThinShell, get, solve
+from .engines import AbstractEngine, Ellipsoid, Robust, Solved, ThinShell, get, solve
 
 
 def _objective(u, y, reference, mask):
@@ -54,6 +56,10 @@ def _check(engine) -> AbstractEngine:
     if isinstance(engine, ThinShell) and engine.mode == "faithful":
         raise ValueError("the faithful Thin-Shell search stops where its intervals close, not at a least-squares "
                          "optimum: it has no derivative to give. Use ThinShell() (default mode) or LM() with fit")
+    if isinstance(engine, Robust):
+        raise ValueError("a Robust fit is not the least-squares optimum (it re-weights and rejects positions by "
+                         "thresholds on the data): fit has no derivative to give for it. Fit its inner engine on the "
+                         "positions it kept (mask=...) to differentiate that fit")
     return engine
 
 
