@@ -2,7 +2,8 @@
 electronic compass.
 
 The sensor error model lives in `jaxcal.core.model`; every engine imports it. JAX runs in
-float64 (`jax_enable_x64` is switched on when the model is imported).
+float64 (`jax_enable_x64` is switched on by `import jaxcal`, which loads no JAX: see
+`_float64`).
 
 The package is layered (`tests/test_layers.py` holds it so):
 
@@ -19,7 +20,26 @@ is cheap and a command loads only what it calls (the recorder never loads JAX).
 from __future__ import annotations
 
 import importlib
+import os as _os
+import sys as _sys
 from importlib.metadata import PackageNotFoundError, version
+
+
+def _float64() -> None:
+    """float64 from `import jaxcal` on, without loading JAX: arrays a user makes before the
+    first jaxcal call (`jnp.asarray(positions)`, or `jax.grad(f)(positions)` converting its
+    argument) would otherwise be float32, and so would their gradients (1.6e-7 off on the
+    README's `jax.jacrev(jaxcal.fit ...)` in a fresh process). JAX reads JAX_ENABLE_X64 when
+    it is imported (the variable is then also in this process's subprocesses' environment);
+    a JAX already imported is switched now."""
+    jax = _sys.modules.get("jax")
+    if jax is not None and hasattr(jax, "config"):
+        jax.config.update("jax_enable_x64", True)
+    else:
+        _os.environ["JAX_ENABLE_X64"] = "1"
+
+
+_float64()
 
 #: Public modules.
 _MODULES = {

@@ -78,3 +78,15 @@ def test_the_device_layer_and_the_file_readers_load_no_jax():
             "print(sorted(m for m in ('jax', 'optimistix', 'emcee', 'matplotlib') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+@pytest.mark.parametrize("order", ["import jaxcal, jax.numpy as jnp", "import jax.numpy as jnp, jaxcal"])
+def test_import_jaxcal_switches_on_float64_without_loading_jax(order):
+    """Arrays made right after `import jaxcal` are float64, whichever is imported first (they
+    were float32 until the first jaxcal call, and so were gradients of them)."""
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "JAX_ENABLE_X64"}  # this process set it: a fresh one
+    code = order + "; print(jnp.zeros(1).dtype, jnp.asarray([0.1]).dtype)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert out.stdout.split() == ["float64", "float64"], out.stdout + out.stderr
