@@ -75,6 +75,8 @@ _API = {
     "attitude": "jaxcal.apps.heading",
     "fit_compass": "jaxcal.apps.compass",
     "fit_compass_batch": "jaxcal.apps.compass_batch",
+    "fit_compass_traced": "jaxcal.apps.compass_batch",
+    "CompassSolved": "jaxcal.core.compass_fit",
     "Compass": "jaxcal.core.compass",
     "parse_axes": "jaxcal.apps.heading",
     "use_cpu_cores": "jaxcal._config",

@@ -17,20 +17,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 
 from ..core import compass as cm
+from ..core import compass_fit
 from ..core import compass_problem as cp
-from ..core import diagnostics as dg
-from ..core import engines, model
 from ..errors import InputError
-from . import compass as app
 from . import compass_report, compass_setup
+from . import compass as app
 
 #: Units whose predicted heading sd (max over the grid, degrees) exceeds this are flagged.
 HEADING_SD_LIMIT_DEG = 0.5
@@ -143,68 +142,13 @@ class BatchCompass:
                       {"acc": self.per_sensor["acc"][i], "mag": self.per_sensor["mag"][i]}, False)
 
 
-def _stage_layout(layout, blocks):
-    """The smallest layout that holds `blocks`: the stages with the SEMs held solve only for
-    what is free (4 or 10 parameters, not 28), so each LM step's Jacobian pushes that many
-    tangents. The iterates are those of the full layout with the rest held (its columns
-    are zero there and its steps 0); `fit_compass` solves the full layout."""
-    return dataclasses.replace(layout, fit_sems="acc" in blocks, nonlinear="acc_cubic" in blocks and layout.nonlinear,
-                               fit_body="body" in blocks and layout.fit_body,
-                               fit_offset="offset" in blocks and layout.fit_offset,
-                               n_runs=layout.n_runs if "runs" in blocks else 0)
-
-
-def _stage(solver, max_steps, c0, runs0, layout, data, blocks, kinds):
-    data = data._replace(kinds=jnp.asarray(kinds))
-    layout = _stage_layout(layout, blocks)
-    if not layout.n_runs:
-        runs0 = jnp.zeros((0, 2))
-    th0 = cp.pack(c0, runs0, layout)
-    W = cp.whitening(th0, c0, layout, data)
-    sol = optx.least_squares(cp.residuals, solver, th0, (c0, layout, data, W, cp.free_mask(layout, blocks), th0),
-                             max_steps=max_steps, throw=False)
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    c, runs = cp.unpack(sol.value, c0, layout)
-    return c, runs, ok, sol.stats["num_steps"]
-
-
-def _circular_mean(x, w):
-    return jnp.arctan2(jnp.sum(w * jnp.sin(x)), jnp.sum(w * jnp.cos(x)))
-
-
 def _unit(acc, mag, noise, field, azimuth, data0, layout, strategy, solver, max_steps, gravity, dip0, A, P):
-    """One unit's fit, pure JAX. `noise` (2,) with NaN: estimated from the per-sensor fits."""
-    va = engines.solve("lm", acc, gravity).vector
-    vm = engines.solve("lm", mag, field).vector
-    pa, pm = model.from_vector(va), model.from_vector(vm)
-    noise = jnp.where(jnp.isnan(noise), jnp.stack([dg.noise_sd_estimate(va, acc, gravity),
-                                                   dg.noise_sd_estimate(vm, mag, field)]), noise)
-    data = data0._replace(acc=acc, mag=mag, noise=noise, azimuth=azimuth)
-    ok = jnp.all(jnp.isfinite(va)) & jnp.all(jnp.isfinite(vm))
-    c = cm.Compass(pa, pm, field=field, gravity=gravity, acc_axes=A, mag_mount=P)
-    spread = jnp.std(jnp.degrees(cm.dip_angles(c, acc, mag)))
-    fixed = dip0 is not None
-    c = dataclasses.replace(c, dip=dip0 if fixed else jnp.mean(cm.dip_angles(c, acc, mag)))
-    n = layout.n_runs
-    dip_blocks = {"mag_rotation"} | (set() if fixed else {"dip"})
-    every = {b for b, _ in layout.blocks()} - ({"dip"} if fixed else set())
-    c, _, ok1, n1 = _stage(solver, max_steps, c, jnp.zeros((n, 2)), layout, data, dip_blocks, cp.KINDS_DIP)
-    pitch, _, head = cm.attitude(c, acc, mag)
-    p, h = jnp.radians(pitch), jnp.radians(head)
-    onehot = (data.run[None, :] == jnp.arange(n)[:, None]).astype(float)  # (n, m)
-    runs0 = jnp.stack([onehot @ p / jnp.sum(onehot, 1), jax.vmap(lambda w: _circular_mean(h, w))(onehot)], -1) \
-        if n else jnp.zeros((0, 2))
-    if layout.fit_offset:
-        c = dataclasses.replace(c, heading_offset=_circular_mean(data.azimuth - h, data.has_azimuth.astype(float)))
-    c, runs, ok2, n2 = _stage(solver, max_steps, c, runs0, layout, data, dip_blocks | {"body", "offset", "runs"},
-                              cp.KINDS_ALL)
-    ok = ok & ok1 & ok2
-    steps = n1 + n2
-    if strategy == "joint":
-        c, runs, ok3, n3 = _stage(solver, max_steps, c, runs, layout, data, every, cp.KINDS_ALL)
-        ok, steps = ok & ok3, steps + n3
-    data = data._replace(kinds=jnp.asarray(cp.KINDS_ALL))
-    th = cp.pack(c, runs, layout)
+    """One unit's fit (`core.compass_fit.fit_unit`) and what the batch reports of it."""
+    sol = compass_fit.fit_unit(acc, mag, noise, field, azimuth, data0, layout, strategy, solver, max_steps, gravity,
+                               dip0, A, P)
+    c, th = sol.compass, sol.theta
+    every = {b for b, _ in layout.blocks()} - ({"dip"} if dip0 is not None else set())
+    data = data0._replace(acc=acc, mag=mag, noise=sol.noise, azimuth=azimuth, kinds=jnp.asarray(cp.KINDS_ALL))
     W = cp.whitening(th, c, layout, data)
     free = cp.free_mask(layout, every)
     args = (c, layout, data, W, free, th)
@@ -216,8 +160,8 @@ def _unit(acc, mag, noise, field, azimuth, data0, layout, strategy, solver, max_
     k = lay0.size
     ga, gm = cm.readings(c, compass_report.grid_rotations())
     grid = cp.heading_sd(th[:k], c, lay0, cov[:k, :k], ga, gm)
-    return dict(theta=th, cov=cov, ok=ok, chi2=chi2, grid=grid, va=va, vm=vm, compass=c, steps=steps, noise=noise,
-                spread=spread)
+    return dict(theta=th, cov=cov, ok=sol.converged, chi2=chi2, grid=grid, va=sol.acc_alone, vm=sol.mag_alone,
+                compass=c, steps=sol.steps, noise=sol.noise, spread=sol.dip_spread_deg)
 
 
 @eqx.filter_jit
@@ -238,6 +182,45 @@ def _per_unit(x, U, name):
     return x
 
 
+class _Structure(NamedTuple):
+    layout: cp.Layout
+    data0: cp.Data
+    A: np.ndarray
+    P: np.ndarray
+    solver: object
+    method: str
+    dip0: float | None
+    run: np.ndarray
+
+
+def _structure(m, run, has_az, acc_axes, mag_axes, dip, nonlinear, body, azimuth_sd_deg, strategy, solver) -> _Structure:
+    """What every unit of a compass fit shares (static: the compiled program's shape): the
+    layout, the positions structure (`Data` without readings), the axis matrices, the
+    solver and the dip, from the arguments of `fit_compass_batch` / `fit_compass_traced`."""
+    from .heading import parse_axes
+
+    if strategy not in app.STRATEGIES:
+        raise ValueError(f"unknown strategy {strategy!r}; choose one of {', '.join(app.STRATEGIES)}")
+    if not (dip == "free" or (isinstance(dip, (int, float)) and not isinstance(dip, bool))):
+        raise ValueError(f"dip must be 'free' or an inclination in degrees, got {dip!r}")
+    run_idx = np.full(m, -1) if run is None else compass_setup.run_labels(run)
+    if len(run_idx) != m:
+        raise InputError(f"run must have one label per position ({m}), got {len(run_idx)}")
+    n_runs = int(run_idx.max()) + 1
+    body = (n_runs > 0 or has_az.any()) if body is None else bool(body)
+    if body and n_runs == 0 and not has_az.any():
+        raise InputError("the body alignment needs pointer runs or known azimuths")
+    layout = cp.Layout(fit_body=body, fit_offset=bool(has_az.any()), nonlinear=nonlinear, n_runs=n_runs)
+    A = parse_axes(acc_axes)
+    P = np.eye(3) if mag_axes is None else A.T @ parse_axes(mag_axes)
+    data0 = cp.Data(jnp.zeros((m, 3)), jnp.zeros((m, 3)), jnp.asarray(run_idx, jnp.int32), jnp.zeros(m),
+                    jnp.asarray(has_az), jnp.zeros(2), jnp.asarray(math.radians(azimuth_sd_deg)), jnp.asarray([0.0, 0.0]),
+                    jnp.asarray(cp.KINDS_ALL))
+    solver, method = app.solver_of(solver)
+    dip0 = None if dip == "free" else math.radians(float(dip))
+    return _Structure(layout, data0, A, P, solver, method, dip0, run_idx)
+
+
 def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field, run=None, azimuth_deg=None, noise_sd=None,
                       acc_axes: str = "+X+Y+Z", mag_axes: str | None = None, dip="free", nonlinear: bool = False,
                       body: bool | None = None, azimuth_sd_deg: float = 0.05, strategy: str = "joint", solver=None,
@@ -252,37 +235,22 @@ def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field, run=None, azi
       unit from its per-sensor fits (as `fit_compass`).
     - `dip`: "free" or degrees; `chunk_size`: units per compiled call (default `CHUNK_SIZE`).
     Other arguments as `fit_compass`."""
-    from .heading import parse_axes
-
     acc, mag = np.asarray(acc, float), np.asarray(mag, float)
     if acc.ndim != 3 or acc.shape[2] != 3 or mag.shape != acc.shape:
         raise InputError(f"acc and mag must both be (units, m, 3) arrays, got {acc.shape} and {mag.shape}")
     if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(mag))):
         raise InputError("acc or mag has NaN or infinite values")
-    if strategy not in app.STRATEGIES:
-        raise ValueError(f"unknown strategy {strategy!r}; choose one of {', '.join(app.STRATEGIES)}")
-    if not (dip == "free" or (isinstance(dip, (int, float)) and not isinstance(dip, bool))):
-        raise ValueError(f"dip must be 'free' or an inclination in degrees, got {dip!r}")
     if chunk_size is not None and chunk_size < 1:
         raise ValueError(f"chunk_size must be positive, got {chunk_size}")
     U, m, _ = acc.shape
     if U == 0:
         raise InputError("no units to fit")
-    run_idx = np.full(m, -1) if run is None else compass_setup.run_labels(run)
-    if len(run_idx) != m:
-        raise InputError(f"run must have one label per position ({m}), got {len(run_idx)}")
     az = np.full((U, m), np.nan) if azimuth_deg is None else np.broadcast_to(np.asarray(azimuth_deg, float), (U, m))
     has_az = np.isfinite(az)
     if not (has_az == has_az[:1]).all():
         raise InputError("the units have known azimuths at different rows: the batch needs one positions structure")
-    has_az = has_az[0]
-    n_runs = int(run_idx.max()) + 1
-    body = (n_runs > 0 or has_az.any()) if body is None else bool(body)
-    if body and n_runs == 0 and not has_az.any():
-        raise InputError("the body alignment needs pointer runs or known azimuths")
-    layout = cp.Layout(fit_body=body, fit_offset=bool(has_az.any()), nonlinear=nonlinear, n_runs=n_runs)
-    A = parse_axes(acc_axes)
-    P = np.eye(3) if mag_axes is None else A.T @ parse_axes(mag_axes)
+    s = _structure(m, run, has_az[0], acc_axes, mag_axes, dip, nonlinear, body, azimuth_sd_deg, strategy, solver)
+    layout, data0, A, P, solver, method, dip0 = s.layout, s.data0, s.A, s.P, s.solver, s.method, s.dip0
     if isinstance(field, str) and field == "auto":
         F, field_source = np.median(np.linalg.norm(mag, axis=2), axis=1), "auto (median raw magnitude)"
     else:
@@ -293,12 +261,7 @@ def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field, run=None, azi
         noise = np.stack([_per_unit(noise_sd["acc"], U, "noise_sd['acc']"), _per_unit(noise_sd["mag"], U, "noise_sd['mag']")], -1)
         if not np.all(noise > 0):
             raise InputError("noise sds must be positive numbers")
-    az_rad = np.where(has_az, np.radians(np.nan_to_num(az)), 0.0)
-    data0 = cp.Data(jnp.zeros((m, 3)), jnp.zeros((m, 3)), jnp.asarray(run_idx, jnp.int32), jnp.zeros(m),
-                    jnp.asarray(has_az), jnp.zeros(2), jnp.asarray(math.radians(azimuth_sd_deg)), jnp.asarray([0.0, 0.0]),
-                    jnp.asarray(cp.KINDS_ALL))
-    solver, method = app.solver_of(solver)
-    dip0 = None if dip == "free" else math.radians(float(dip))
+    az_rad = np.where(has_az[0], np.radians(np.nan_to_num(az)), 0.0)
     chunk = min(chunk_size or CHUNK_SIZE, U)
     parts = []
     for start in range(0, U, chunk):
@@ -310,9 +273,60 @@ def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field, run=None, azi
         parts.append(jax.tree_util.tree_map(lambda x: np.asarray(x)[:n], out))
     out = jax.tree_util.tree_map(lambda *x: np.concatenate(x), *parts)
     sd = np.sqrt(np.diagonal(out["cov"], axis1=1, axis2=2))
-    setup = {"data0": data0, "azimuth": az_rad, "run": run_idx, "A": A, "P": P, "method": method, "strategy": strategy,
+    setup = {"data0": data0, "azimuth": az_rad, "run": s.run, "A": A, "P": P, "method": method, "strategy": strategy,
              "dip_mode": "free" if dip0 is None else "fixed", "field_source": field_source}
     return BatchCompass(theta=out["theta"], sd=sd, names=layout.names(), converged=out["ok"], chi2_dof=out["chi2"],
                         heading_sd_grid=out["grid"], layout=layout, compass=out["compass"],
                         per_sensor={"acc": out["va"], "mag": out["vm"]}, cov=out["cov"], steps=out["steps"],
                         noise_sd=out["noise"], dip_spread_deg=out["spread"], setup=setup)
+
+
+_fit_unit = eqx.filter_jit(compass_fit.fit_unit)
+
+
+def fit_compass_traced(acc, mag, *, gravity=1000.0, field, run=None, azimuth_deg=None, noise_sd=None,
+                       acc_axes: str = "+X+Y+Z", mag_axes: str | None = None, dip="free", nonlinear: bool = False,
+                       body: bool | None = None, azimuth_sd_deg: float = 0.05, strategy: str = "joint", solver=None,
+                       max_steps: int = 256) -> compass_fit.CompassSolved:
+    """One unit's compass fit as a traced function: the compass counterpart of `jaxcal.fit`,
+    which `jax.jit`, `jax.vmap` and `jax.grad` see through (`core.compass_fit`: each stage's
+    derivative is the implicit-function derivative of its optimum; NaN where a stage did not
+    converge).
+
+        sol = fit_compass_traced(acc, mag, gravity=1000.0, field=481.25, run=labels)
+        jax.grad(lambda m: cm.attitude(fit_compass_traced(acc, m, ...).compass, a, b)[2])(mag)
+
+    `acc`, `mag` (m, 3), `gravity`, `field` (a number or `"auto"`: the median raw
+    magnitude) and the `noise_sd` values {"acc": sd, "mag": sd} may be traced; what sets the
+    program's shape is given concretely: `run` (m,) labels, `azimuth_deg` (m,) (NaN: no
+    known azimuth at that row), the axes, `dip` ("free" or degrees), `nonlinear`, `body`,
+    `strategy`, `solver`, `max_steps` (as `fit_compass`). The magnetometer's mounting is
+    given (`mag_axes`), not detected; data are assumed checked (`fit_compass` is the checked
+    host call, and says what a result means).
+
+    **Returns:** `core.compass_fit.CompassSolved` (`compass`, `runs`, `theta`, `converged`,
+    `steps`, `noise`, the per-sensor fits, `dip_spread_deg`)."""
+    acc, mag = jnp.asarray(acc, dtype=float), jnp.asarray(mag, dtype=float)
+    if acc.ndim != 2 or acc.shape[1] != 3 or mag.shape != acc.shape:
+        raise ValueError(f"acc and mag must both be (m, 3) arrays of one shape, got {acc.shape} and {mag.shape}")
+    m = acc.shape[0]
+    if azimuth_deg is None:
+        az = np.full(m, np.nan)
+    elif isinstance(azimuth_deg, jax.core.Tracer):
+        raise TypeError("azimuth_deg says which rows have a known azimuth (the program's shape): give it as a "
+                        "concrete array, not a traced one")
+    else:
+        az = np.asarray(azimuth_deg, float)
+        if az.shape != (m,):
+            raise ValueError(f"azimuth_deg must have one value per row ({m}), got shape {az.shape}")
+    has_az = np.isfinite(az)
+    s = _structure(m, run, has_az, acc_axes, mag_axes, dip, nonlinear, body, azimuth_sd_deg, strategy, solver)
+    if isinstance(field, str):
+        if field != "auto":
+            raise ValueError(f"field must be a number or 'auto', got {field!r}")
+        field = jnp.median(jnp.linalg.norm(mag, axis=1))
+    noise = jnp.full(2, jnp.nan) if noise_sd is None else jnp.stack(
+        [jnp.asarray(noise_sd["acc"], float), jnp.asarray(noise_sd["mag"], float)])
+    return _fit_unit(acc, mag, noise, jnp.asarray(field, float), jnp.asarray(np.where(has_az, np.radians(np.nan_to_num(az)), 0.0)),
+                     s.data0, s.layout, strategy, s.solver, max_steps, jnp.asarray(gravity, float), s.dip0,
+                     jnp.asarray(s.A), jnp.asarray(s.P))
