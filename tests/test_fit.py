@@ -166,3 +166,17 @@ def test_the_ellipsoid_fit_is_differentiated_as_the_function_it_is(unit):
     h[2, 1] = 1e-3
     fd = (np.asarray(f(y + h)) - np.asarray(f(y - h))) / 2e-3
     np.testing.assert_allclose(J[:, 2, 1], fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
+
+
+@pytest.mark.parametrize("call, use", [
+    (lambda y: jaxcal.calibrate(y, REF).params.sf_x, r"jaxcal\.fit\(positions"),
+    (lambda y: jaxcal.calibrate_batch(y[None], REF).vector.sum(), r"jax\.vmap\(lambda y, mask: jaxcal\.fit"),
+    (lambda y: jaxcal.fit_compass(y, y, gravity=REF).compass.dip, r"jaxcal\.fit_compass_traced"),
+    (lambda y: jaxcal.fit_compass_batch(y[None], y[None], field=500.0).theta.sum(), r"jax\.vmap over jaxcal\.fit_compass_traced"),
+], ids=["calibrate", "calibrate_batch", "fit_compass", "fit_compass_batch"])
+def test_the_host_calls_refuse_tracers_naming_the_traced_function(unit, call, use):
+    """calibrate & co. stay the checked host calls on top of fit; traced, they say so and
+    name the function to use (it was JAX's TracerArrayConversionError from their checks)."""
+    y, _, _ = unit
+    with pytest.raises(TypeError, match=r"checked host call and cannot be traced .* In traced code use " + use):
+        jax.grad(call)(y)

@@ -132,6 +132,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
     `InputError` (the message says which and what motion to add); an unconverged solve is
     returned with `converged=False` and a reason (and a `RuntimeWarning`).
     """
+    checks.host_only("jaxcal.calibrate", "jaxcal.fit(positions, reference, engine)", positions, reference, noise_sd)
     engine = engines.get(method)
     if robust is not None:
         if robust not in _robust.LOSSES:

@@ -121,6 +121,30 @@ def check_dof(m: int, noise_fixed: bool) -> None:
         )
 
 
+def host_only(name: str, use: str, *values) -> None:
+    """Refuse traced input (under `jax.jit`, `jax.grad`, `jax.vmap`) to a checked host call
+    with a message naming the traced function to use, instead of JAX's
+    TracerArrayConversionError from deep inside the checks (which read the data on the host)."""
+    if not any(type(v).__module__.startswith("jax") for v in _leaves(values)):
+        return  # numpy, lists, numbers: nothing traced (and no JAX import for the check)
+    import jax
+
+    if any(isinstance(v, jax.core.Tracer) for v in jax.tree_util.tree_leaves(values)):
+        raise TypeError(f"{name} is a checked host call and cannot be traced (jax.jit, jax.grad, jax.vmap): its "
+                        f"checks read the data on the host. In traced code use {use} (data assumed checked)")
+
+
+def _leaves(x):
+    if isinstance(x, (list, tuple)):
+        for v in x:
+            yield from _leaves(v)
+    elif isinstance(x, dict):
+        for v in x.values():
+            yield from _leaves(v)
+    else:
+        yield x
+
+
 def check_inputs(y, reference, *, min_positions: int = MIN_POSITIONS, input_units: str | None = None) -> np.ndarray:
     """Refuse data that cannot determine the nine parameters; returns y as float (m, 3).
 

@@ -219,6 +219,8 @@ def fit_compass(acc, mag, *, gravity: float = 1000.0, field="auto", acc_axes: st
         raise ValueError(f"unknown strategy {strategy!r}; choose one of {', '.join(STRATEGIES)}")
     if not (dip == "free" or isinstance(dip, (int, float))):
         raise ValueError(f"dip must be 'free' or an inclination in degrees, got {dip!r}")
+    checks.host_only("jaxcal.fit_compass", "jaxcal.fit_compass_traced(acc, mag, gravity=..., field=...)", acc, mag,
+                     gravity, field, noise_sd)
     acc, mag = _rows(acc, "acc"), _rows(mag, "mag")
     if len(acc) != len(mag):
         raise InputError(f"acc has {len(acc)} rows but mag has {len(mag)}: the compass needs paired rows")

@@ -28,7 +28,7 @@ from ..core import compass as cm
 from ..core import compass_fit
 from ..core import compass_problem as cp
 from ..errors import InputError
-from . import compass_report, compass_setup
+from . import checks, compass_report, compass_setup
 from . import compass as app
 
 #: Units whose predicted heading sd (max over the grid, degrees) exceeds this are flagged.
@@ -235,6 +235,7 @@ def fit_compass_batch(acc, mag, *, gravity: float = 1000.0, field, run=None, azi
       unit from its per-sensor fits (as `fit_compass`).
     - `dip`: "free" or degrees; `chunk_size`: units per compiled call (default `CHUNK_SIZE`).
     Other arguments as `fit_compass`."""
+    checks.host_only("jaxcal.fit_compass_batch", "jax.vmap over jaxcal.fit_compass_traced", acc, mag, field, noise_sd)
     acc, mag = np.asarray(acc, float), np.asarray(mag, float)
     if acc.ndim != 3 or acc.shape[2] != 3 or mag.shape != acc.shape:
         raise InputError(f"acc and mag must both be (units, m, 3) arrays, got {acc.shape} and {mag.shape}")

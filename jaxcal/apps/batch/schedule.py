@@ -60,6 +60,8 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
     **Returns:** a `BatchResult`, one entry per input unit in input order. Bad units are
     flagged (see the module docstring), never raised.
     """
+    checks.host_only("jaxcal.calibrate_batch", "jax.vmap(lambda y, mask: jaxcal.fit(y, reference, engine, mask=mask))",
+                     positions, reference, mask, noise_sd)
     engine = engines.get(method)
     input_units = checks.check_input_units(input_units)
     qa = qa or QA()
