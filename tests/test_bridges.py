@@ -474,3 +474,50 @@ def test_emulator_command_line(run_cli, tmp_path):
         proc.send_signal(signal.SIGINT)
         _, stderr = proc.communicate(timeout=20)
     assert "ADIS16405 emulator (usb-iss" in stderr and "sent 10 samples" in stderr
+
+
+def _emulator_process(*args):
+    import os
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "jaxcal.sim.emulator", "--bridge", "stream", "--protocol", "9",
+                             "--hold", "20", "--move", "5", "--rate", "0", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "JAXCAL_CACHE_DIR": "off"})
+    return proc, proc.stdout.readline().strip()
+
+
+def test_emulator_command_line_session_end_closes_the_port(run_cli, tmp_path):
+    """The default (--at-end close): a recording longer than the session holds every sample
+    and ends with exit 2, the device gone; the emulator says the session's length first."""
+    proc, path = _emulator_process()
+    try:
+        code, _, err = run_cli("record", "--port", path, "--bridge", "stream", "--out", tmp_path / "r.csv",
+                               "--duration", 600)
+        assert code == 2 and "went away after 220 samples" in err, err
+        assert len(read_record(tmp_path / "r.csv")["t"]) == 220  # 9 x 20 still + 8 x 5 moving
+    finally:
+        _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 0 and "(stream, 220 samples, at end: close;" in stderr, stderr
+
+
+def test_emulator_command_line_at_end_silence_keeps_the_port_open(run_cli, tmp_path):
+    """--at-end silence keeps the port open and quiet until Ctrl-C (the command line closed
+    it when the session ended, so --at-end silence behaved as close): a second recorder
+    after the session finds the port and no data."""
+    import signal
+
+    proc, path = _emulator_process("--at-end", "silence")
+    try:
+        code, _, err = run_cli("record", "--port", path, "--bridge", "stream", "--out", tmp_path / "a.csv",
+                               "--count", 220)
+        assert code == 0, err
+        code, _, err = run_cli("record", "--port", path, "--bridge", "stream", "--out", tmp_path / "b.csv",
+                               "--timeout", 1, "--count", 1)
+        assert code == 2 and "no valid frame from the stream bridge" in err and "went away" not in err, err
+        assert proc.poll() is None  # still serving
+    finally:
+        proc.send_signal(signal.SIGINT)
+        _, stderr = proc.communicate(timeout=60)
+    assert "at end: silence" in stderr and "sent 220 samples" in stderr, stderr

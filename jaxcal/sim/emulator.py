@@ -43,7 +43,9 @@ command, counting every `61 3E 00 …` received, answered well or not):
 Every frame written is logged in `emulator.sent` (a `SentFrame` each), so a test can
 compare a recording with what was sent; `emulator.commands` logs what a usb-iss client sent.
 
-From the command line (prints the pty path, serves until the session ends or Ctrl-C):
+From the command line (prints the pty path as its first line on stdout, then on stderr the
+session's length; serves until the session ends — `--at-end close`, the default, closes the
+port then — or, with `--at-end silence` or `--loop`, until Ctrl-C):
 
     python -m jaxcal.sim.emulator --bridge stream --rate 819.2 --protocol paper-acc
 """
@@ -517,7 +519,9 @@ def main(argv=None) -> int:
     p.add_argument("--fault", action="append", default=[], metavar="KIND@INDEX[=ARG]",
                    help=f"inject a fault ({', '.join(FAULTS)}); repeatable")
     p.add_argument("--loop", action="store_true", help="repeat the session forever")
-    p.add_argument("--at-end", choices=("silence", "close"), default="close")
+    p.add_argument("--at-end", choices=("silence", "close"), default="close",
+                   help="when the session ends: close the port (default; a recorder then reports that the device "
+                        "went away), or fall silent and keep it open until Ctrl-C")
     args = p.parse_args(argv)
     session = make_session(protocol=args.protocol, preset=args.preset, hold=args.hold, move=args.move,
                            seed=args.seed, start_position=args.start_position)
@@ -526,13 +530,17 @@ def main(argv=None) -> int:
     print(emu.path, flush=True)
     from ..core import model
 
-    print(f"ADIS16405 emulator ({args.bridge}, {len(session)} samples, truth: "
+    paced = args.rate and args.bridge != "usb-iss"  # usb-iss: as fast as the recorder polls
+    length = f"{len(session)} samples" + (f" = {len(session) / args.rate:.1f} s at {args.rate:.1f}/s" if paced else "")
+    print(f"ADIS16405 emulator ({args.bridge}, {length}, at end: {'loop' if args.loop else args.at_end}; truth: "
           + "; ".join(f"{s} {model.to_dict(p)}" for s, p in session.truth.items()) + ")",
           file=sys.stderr, flush=True)
     emu.start()
     try:
         while not emu.wait(0.2):
-            if not emu._thread.is_alive():
+            # A session that ended in silence keeps the port open (and quiet) until Ctrl-C,
+            # as --at-end silence says; only an error ends the process early.
+            if not emu._thread.is_alive() and emu.error is not None:
                 break
     except KeyboardInterrupt:
         pass
