@@ -2,6 +2,7 @@
 
 import io as stdio
 import json
+import re
 
 import numpy as np
 import pytest
@@ -464,3 +465,24 @@ def test_a_raw_recording_is_refused_with_the_segment_command(write_columns, run_
     assert len(io.read_positions(path, all_rows=True).xyz) == 30
     code, _, err = run_cli("calibrate", path, "--reference", 1000)
     assert code == 2 and "jaxcal segment" in err and "--all-rows" in err
+
+
+@pytest.mark.parametrize("sep, named", [("|", "'|' (pipes)"), (" ", "spaces")])
+def test_a_separator_that_is_not_read_is_named(write_text, sep, named):
+    """A file separated by pipes or blanks reads as one column: the message names the
+    separator, not only the columns it then lacks."""
+    y = _sphere()
+    text = sep.join(["acc_x", "acc_y", "acc_z"]) + "\n" + "\n".join(sep.join(repr(float(v)) for v in r) for r in y) + "\n"
+    with pytest.raises(InputError, match=r"the header is one column: its fields look separated by " + re.escape(named)
+                       + r", and CSV fields are read separated by commas, semicolons or tabs"):
+        io.read_positions(write_text("sep.csv", text), "acc")
+
+
+def test_a_raw_recording_given_to_compass_is_refused_with_the_segment_command(write_columns, run_cli):
+    y = _sphere(30)
+    path = write_columns("rec.csv", {"t": np.arange(30) / 819.2, "seq": np.arange(30), "acc_x": y[:, 0],
+                                     "acc_y": y[:, 1], "acc_z": y[:, 2], "mag_x": y[:, 0] / 2, "mag_y": y[:, 1] / 2,
+                                     "mag_z": y[:, 2] / 2})
+    code, _, err = run_cli("compass", path, "--acc-reference", 1000, "--mag-reference", 500)
+    assert code == 2 and f"`jaxcal segment {path} --out positions.csv` and fit the compass to positions.csv" in err, err
+    assert "--all-rows" in err

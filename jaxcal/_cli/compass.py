@@ -35,24 +35,27 @@ def add_arguments(p):
     p.add_argument("--azimuth-sd", type=float, default=0.05, metavar="DEG", help="sd of the known azimuths (default 0.05)")
     p.add_argument("--max-steps", type=int, default=256)
     p.add_argument("--json", metavar="OUT.json", help="write the compass JSON")
+    p.add_argument("--all-rows", action="store_true",
+                   help="take every row of a raw recording (t, seq columns) as a position, instead of refusing it")
     from ..apps.igrf import add_place_arguments
 
     add_place_arguments(p, "field (--mag-reference igrf, --dip igrf)")
 
 
-def read_session(path, run_column=None, azimuth_column="azimuth_deg"):
+def read_session(path, run_column=None, azimuth_column="azimuth_deg", all_rows=False):
     """(acc, mag, run labels or 'auto' or None, azimuths or None) of a paired CSV; rows with
     one `position` value are averaged (their run and azimuth must agree)."""
     import numpy as np
 
     from ..errors import InputError
-    from ..files.io import group_mean, read_table, valid_rows
+    from ..files.io import check_not_recording, group_mean, read_table, valid_rows
 
     table = read_table(path)
     need = [f"{s}_{a}" for s in ("acc", "mag") for a in "xyz"]
     missing = [c for c in need if c not in table.header]
     if missing:
-        raise InputError(f"{table.path}: a compass fit needs columns {', '.join(missing)} (header: {','.join(table.header)})")
+        raise InputError(f"{table.path}: a compass fit needs columns {', '.join(missing)} (header: {table.described()})")
+    check_not_recording(table, all_rows, "fit the compass to positions.csv")
     values = table.numeric(need)
     valid_rows(table, values, False)
     run = None
@@ -96,7 +99,7 @@ def run(args):
     from ..files.compass_json import save_compass
     from .compass_summary import print_summary
 
-    acc, mag, runs, az, path = read_session(args.file, args.run_column, args.azimuth_column)
+    acc, mag, runs, az, path = read_session(args.file, args.run_column, args.azimuth_column, args.all_rows)
     need_igrf = str(args.mag_reference).lower() == "igrf" or str(args.dip).lower() == "igrf"
     place = igrf.field_from_args(args) if need_igrf else None
     if not need_igrf and igrf.place_given(args):

@@ -47,7 +47,7 @@ def apply_compass(cal: Compass, table: io.Table) -> dict[str, np.ndarray]:
     missing = [c for c in need if c not in table.header]
     if missing:
         raise InputError(f"{table.path}: a compass calibration needs columns {', '.join(missing)} "
-                         f"(header: {','.join(table.header)})")
+                         f"(header: {table.described()})")
     raw = table.numeric(need)
     acc, mag = raw[:, :3], raw[:, 3:]
     c = compass_from_record(cal.record, table.path)[0]

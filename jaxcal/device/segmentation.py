@@ -70,7 +70,7 @@ def read_recording(path) -> Recording:
     if not any(s in present for s in ("acc", "mag")):
         raise InputError(f"{table.path}: segment needs acc_x,acc_y,acc_z or mag_x,mag_y,mag_z columns (the "
                          f"sensor whose positions are averaged; gyro_x,gyro_y,gyro_z help find stillness) — "
-                         f"header: {','.join(table.header)}")
+                         f"header: {table.described()}")
     names = [f"{s}_{a}" for s in present for a in "xyz"]
     v = table.numeric(names)
     if not np.isfinite(v).all():

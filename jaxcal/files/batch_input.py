@@ -117,7 +117,7 @@ def _compass_values(table, compass):
     missing = [c for c in COMPASS_COLUMNS if c not in table.header]
     if missing:
         raise InputError(f"{table.path}: a compass batch needs columns {', '.join(missing)} "
-                         f"(header: {','.join(table.header)})")
+                         f"(header: {table.described()})")
     aux = np.full((len(table.rows), 2), np.nan)
     if compass.run and table.has(compass.run):
         aux[:, 0] = run_labels(table.text(compass.run))

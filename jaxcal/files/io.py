@@ -43,6 +43,18 @@ class Table:
     def has(self, *names) -> bool:
         return all(n in self.header for n in names)
 
+    def described(self) -> str:
+        """The header as an error message shows it; when it is one column holding a separator
+        that is not read, the message names that separator (the mistake is the delimiter,
+        not the column names)."""
+        text = ",".join(self.header)
+        if len(self.header) == 1:
+            for sep, name in _UNREAD_DELIMITERS.items():
+                if sep in self.header[0].strip():
+                    return (f"{text}; the header is one column: its fields look separated by {name}, and CSV "
+                            "fields are read separated by commas, semicolons or tabs")
+        return text
+
     def text(self, name) -> np.ndarray:
         i = self.header.index(name)
         return np.array([r[i] for r in self.rows], dtype=object)
@@ -78,6 +90,10 @@ def _not_a_number(cell: str) -> str:
 #: Field separators read besides the comma, when the header holds one of them and no comma
 #: (spreadsheets in many locales save CSV with semicolons; tab-separated exports).
 _OTHER_DELIMITERS = {";": "semicolon", "\t": "tab"}
+
+
+#: Separators that are not read, named when a header comes out as one column.
+_UNREAD_DELIMITERS = {"|": "'|' (pipes)", " ": "spaces", ":": "colons"}
 
 
 def _delimiter(first_line: str) -> str:
@@ -166,7 +182,7 @@ def sensor_columns(table: Table, sensor: str | None) -> tuple[list[str], str | N
             raise InputError(f"{table.path}: has both acc_* and mag_* columns; say which with --sensor acc or --sensor mag")
         raise InputError(
             f"{table.path}: no x,y,z or acc_x,acc_y,acc_z or mag_x,mag_y,mag_z columns "
-            f"(header: {','.join(table.header)})"
+            f"(header: {table.described()})"
         )
     if sensor not in SENSOR_UNITS:
         raise InputError(f"unknown sensor {sensor!r}; choose acc or mag")
@@ -175,7 +191,7 @@ def sensor_columns(table: Table, sensor: str | None) -> tuple[list[str], str | N
     if has_xyz:
         return ["x", "y", "z"], sensor, SENSOR_UNITS[sensor]
     missing = [c for c in (f"{sensor}_x", f"{sensor}_y", f"{sensor}_z") if c not in table.header]
-    raise InputError(f"{table.path}: --sensor {sensor} needs columns {', '.join(missing)} (header: {','.join(table.header)})")
+    raise InputError(f"{table.path}: --sensor {sensor} needs columns {', '.join(missing)} (header: {table.described()})")
 
 
 def valid_rows(table: Table, values: np.ndarray, drop_invalid: bool) -> tuple[np.ndarray, int]:
@@ -222,6 +238,17 @@ class Positions:
 RECORDING_COLUMNS = ("t", "seq")
 
 
+def check_not_recording(table: Table, all_rows: bool, then: str = "calibrate positions.csv") -> None:
+    """Refuse a raw recording of `jaxcal record` (`t`, `seq` columns and no `position`:
+    every row a sample, taken while the unit moved as well as while it was still) where
+    static positions are read, naming the `jaxcal segment` command that finds them, unless
+    `all_rows` (`--all-rows`) takes every row as a position."""
+    if table.has(*RECORDING_COLUMNS) and not table.has("position") and not all_rows:
+        raise InputError(f"{table.path}: a raw recording ({len(table.rows)} samples with t and seq columns), not "
+                         f"static positions: find them first with `jaxcal segment {table.path} --out positions.csv` "
+                         f"and {then} (or pass --all-rows to take every sample as a position)")
+
+
 def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = False,
                    min_positions: int = MIN_POSITIONS, all_rows: bool = False) -> Positions:
     """Read one sensor's static positions (rows with one `position` value are averaged).
@@ -232,10 +259,7 @@ def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = Fals
     position. With `drop_invalid`, rows with NaN, infinite or empty cells are skipped."""
     table = read_table(path)
     cols, sensor, units = sensor_columns(table, sensor)
-    if table.has(*RECORDING_COLUMNS) and not table.has("position") and not all_rows:
-        raise InputError(f"{table.path}: a raw recording ({len(table.rows)} samples with t and seq columns), not "
-                         f"static positions: find them first with `jaxcal segment {table.path} --out positions.csv` "
-                         "and calibrate positions.csv (or pass --all-rows to take every sample as a position)")
+    check_not_recording(table, all_rows)
     values = table.numeric(cols, empty_as_nan=drop_invalid)
     keys = table.numeric(["position"], empty_as_nan=drop_invalid)[:, 0] if table.has("position") else None
     # A NaN/inf position id is an invalid row too (else those rows silently form one position).
@@ -265,7 +289,7 @@ def read_pairs(path, *, drop_invalid: bool = False):
     need = [f"{s}_{a}" for s in ("acc", "mag") for a in "xyz"]
     missing = [c for c in need if c not in table.header]
     if missing:
-        raise InputError(f"{table.path}: heading needs columns {', '.join(missing)} (header: {','.join(table.header)})")
+        raise InputError(f"{table.path}: heading needs columns {', '.join(missing)} (header: {table.described()})")
     values = table.numeric(need, empty_as_nan=drop_invalid)
     keys = table.numeric(["position"], empty_as_nan=drop_invalid)[:, 0] if table.has("position") else None
     checked = values if keys is None else np.column_stack([values, keys])
