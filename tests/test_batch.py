@@ -342,6 +342,23 @@ def test_progress_bar(capsys):
     assert "unit" in capsys.readouterr().err
 
 
+def test_the_default_progress_bar_only_on_a_terminal(monkeypatch):
+    """A run of many chunks draws a bar by default only when stderr is a terminal (never
+    into a redirected log); progress=False (--no-progress) never."""
+    import sys
+
+    from jaxcal.apps.batch import schedule
+
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: False)
+    assert schedule._progress_bar(None, 1000, 10) is None
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert schedule._progress_bar(False, 1000, 10) is None
+    assert schedule._progress_bar(None, 1000, 2) is None  # a short run: no bar
+    bar = schedule._progress_bar(None, 1000, 10)
+    assert bar is not None
+    bar.close()
+
+
 # --- Dask and devices --------------------------------------------------------------------
 
 def test_dask_path_equals_local_run(poisoned):

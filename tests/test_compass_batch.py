@@ -80,7 +80,7 @@ def batch_run(sims, field, tmp_path_factory):
 
     write_csv(d / "units.csv", _columns(sims + [sims[0]], ["u0", "u1", "u2", "u3"], nan))
     code = main([str(a) for a in ("batch", d / "units.csv", *COMMON, "--mag-reference", field, "--out", d / "r.csv",
-                                  "--json-dir", d / "json")])
+                                  "--json-dir", d / "json", "--no-progress")])  # accepted, as everywhere (issue 19)
     return code, d
 
 
@@ -167,6 +167,7 @@ def units_csv(sims, write_columns):
     (("--sensor", "acc"), "--sensor: not with --compass"),
     (("--reference", 1000), "--reference: not with --compass"),
     (("--max-rmse", 1.0), "--max-rmse: not with --compass"),
+    (("--progress",), "--progress: not with --compass"),  # no bar to draw; --no-progress is accepted (batch_run)
     (("--run-column", "auto"), "--run-column auto is not in the batch"),
     (("--mag-axes", "auto"), "--mag-axes auto is not in the batch"),
     (("--dip", "igrf"), "--dip igrf"),

@@ -285,6 +285,27 @@ def test_cli_posterior_infers_the_sensor_and_takes_no_progress(run_cli, tmp_path
     assert "sensor mag" in out and "\r" not in err
 
 
+def test_cli_posterior_bar_only_on_a_terminal_and_never_with_no_progress(run_cli, tmp_path, monkeypatch):
+    """An MCMC run long enough for a bar (the threshold set to 0 s): none into a captured
+    (redirected) stderr, none on a terminal with --no-progress, one when asked for — so the
+    check can see a bar (tqdm's carriage returns, the 20 KB of a redirected log in issue 19)."""
+    import sys
+
+    from jaxcal.apps.posterior import sampler
+    from jaxcal.sim.demo import data_file
+
+    monkeypatch.setattr(sampler, "PROGRESS_AFTER_S", 0.0)
+    args = ("posterior", data_file("adis16405_mag.csv"), "--reference", "481.25", "--walkers", 20, "--steps", 30,
+            "--json", tmp_path / "p.json")
+    code, _, err = run_cli(*args)
+    assert code == 0 and "\r" not in err, err
+    code, _, err = run_cli(*args, "--progress")
+    assert code == 0 and "\r" in err
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    code, _, err = run_cli(*args, "--no-progress")
+    assert code == 0 and "\r" not in err
+
+
 def test_progress_bars_only_on_a_terminal(monkeypatch):
     import sys
 

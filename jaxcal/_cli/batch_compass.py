@@ -26,7 +26,7 @@ SENSOR_ONLY = (("sensor", "--sensor", None), ("reference", "--reference", None),
                ("max_condition", "--max-condition", None), ("min_per_quadrant", "--min-per-quadrant", None),
                ("max_angle_deg", "--max-angle-deg", None), ("max_sf_deviation", "--max-sf-deviation", None),
                ("max_bias", "--max-bias", None), ("thinshell_mode", "--thinshell-mode", "default"),
-               ("progress", "--progress", None))
+               ("progress", "--progress", (None, False)))  # --no-progress is harmless: the compass batch draws no bar
 #: Options of --compass only.
 COMPASS_ONLY = (("acc_reference", "--acc-reference"), ("mag_reference", "--mag-reference"),
                 ("run_column", "--run-column"), ("azimuth_column", "--azimuth-column"), ("axes", "--axes"),
@@ -69,7 +69,8 @@ def check_options(args):
     from ..errors import InputError
 
     if args.compass:
-        bad = [flag for dest, flag, unset in SENSOR_ONLY if getattr(args, dest) != unset]
+        bad = [flag for dest, flag, unset in SENSOR_ONLY
+               if getattr(args, dest) not in (unset if isinstance(unset, tuple) else (unset,))]
         if bad:
             raise InputError(f"{', '.join(bad)}: not with --compass (the compass reads acc_* and mag_* together; "
                              "references are --acc-reference and --mag-reference)")
