@@ -479,18 +479,31 @@ def test_a_calibration_that_names_no_sensor_needs_force_for_heading(run_cli, swe
     assert code == 2 and "names no sensor" in err and "--force" in err
     code, out, err = run_cli("heading", path, "--acc-cal", anon, "--mag-cal", mag_cal, "--force")
     assert code == 0, err
+    rec = json.loads(open(mag_cal).read())
+    rec["sensor"], rec["units"] = None, None
+    anon_mag = tmp_path / "anon_mag.json"
+    anon_mag.write_text(json.dumps(rec))
+    code, out, err = run_cli("heading", path, "--acc-cal", acc_cal, "--mag-cal", anon_mag)
+    assert code == 2 and "cannot be checked to be the mag calibration" in err and "--force" in err, err
 
 
-def test_swapped_acc_and_mag_columns_are_warned(run_cli, write_columns):
+def test_swapped_acc_and_mag_columns_are_warned(run_cli, write_columns, tmp_path):
     """acc_z and mag_z swapped once calibrated silently (RMSE 35 mg): the angle between
     gravity and the field of a paired file then varies far beyond noise, and both
     calibrate and heading say so; the sound file gives no such warning."""
     sim = simulator.simulate(preset="adis16405-table1", sensor="both", protocol="paper", seed=1)
     cols = {f"{s}_{a}": getattr(sim, s)[:, i] for s in ("acc", "mag") for i, a in enumerate("xyz")}
     good = write_columns("good.csv", cols)
-    code, _, err = run_cli("calibrate", good, "--sensor", "acc", "--reference", 1000)
+    code, _, err = run_cli("calibrate", good, "--sensor", "acc", "--reference", 1000, "--json", tmp_path / "acc.json")
+    assert code == 0 and "angle between gravity and the field" not in err, err
+    code, _, err = run_cli("calibrate", good, "--sensor", "mag", "--reference", 481.25, "--json", tmp_path / "mag.json")
+    assert code == 0 and "angle between gravity and the field" not in err, err
+    cals = ("--acc-cal", tmp_path / "acc.json", "--mag-cal", tmp_path / "mag.json")
+    code, _, err = run_cli("heading", good, *cals)
     assert code == 0 and "angle between gravity and the field" not in err, err
     cols["acc_z"], cols["mag_z"] = cols["mag_z"], cols["acc_z"]
     bad = write_columns("swapped.csv", cols)
     code, _, err = run_cli("calibrate", bad, "--sensor", "acc", "--reference", 1000)
     assert "angle between gravity and the field varies by" in err and "swapped" in err, err
+    code, _, err = run_cli("heading", bad, *cals)
+    assert code == 0 and "angle between gravity and the field varies by" in err and "swapped" in err, err
