@@ -4,6 +4,7 @@
 import csv
 import io as stdio
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -479,7 +480,7 @@ def test_a_calibration_that_names_no_sensor_needs_force_for_heading(run_cli, swe
     assert code == 2 and "names no sensor" in err and "--force" in err
     code, out, err = run_cli("heading", path, "--acc-cal", anon, "--mag-cal", mag_cal, "--force")
     assert code == 0, err
-    rec = json.loads(open(mag_cal).read())
+    rec = json.loads(pathlib.Path(mag_cal).read_text())
     rec["sensor"], rec["units"] = None, None
     anon_mag = tmp_path / "anon_mag.json"
     anon_mag.write_text(json.dumps(rec))

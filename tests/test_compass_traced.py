@@ -96,7 +96,7 @@ def test_the_derivative_matches_finite_differences(session, forward):
 def test_reverse_mode_is_the_same_derivative(session, forward):
     """jax.grad of the heading (the tangent rule transposed) against the forward-mode
     directional derivative: ∇h · v = dh(v)."""
-    s, acc, mag, field = session
+    _, acc, mag, field = session
     f, jvp = forward
     p = (acc, mag, jnp.asarray(field), jnp.asarray(1000.0))
     t = _direction(session)
@@ -106,7 +106,7 @@ def test_reverse_mode_is_the_same_derivative(session, forward):
 
 
 def test_vmap_over_units_equals_one_unit_at_a_time(session, forward):
-    s, acc, mag, field = session
+    _, acc, mag, field = session
     f, jvp = forward
     accs = jnp.stack([acc, acc * 1.0005 + 0.3])
     mags = jnp.stack([mag, mag])
@@ -139,7 +139,7 @@ def test_an_unconverged_stage_has_a_nan_derivative(session):
 
 
 def test_the_positions_structure_must_be_concrete(session):
-    s, acc, mag, field = session
+    _, acc, mag, field = session
     with pytest.raises(TypeError, match="azimuth_deg says which rows have a known azimuth"):
         jax.jit(lambda z: jaxcal.fit_compass_traced(acc, mag, field=field, azimuth_deg=z).theta)(jnp.zeros(len(acc)))
     with pytest.raises(ValueError, match="field must be a number or 'auto'"):

@@ -154,7 +154,7 @@ def test_a_robust_fit_refuses_to_be_differentiated(unit):
     """IRLS is not the least-squares optimum: the implicit derivative of that optimum gave
     1e-5 for a position the robust fit had rejected (finite differences: 0)."""
     y, _, _ = unit
-    with pytest.raises(ValueError, match="Robust fit is not the least-squares optimum.*mask="):
+    with pytest.raises(TypeError, match="Robust fit is not the least-squares optimum.*mask="):
         jaxcal.fit(y, REF, Robust())
 
 

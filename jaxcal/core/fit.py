@@ -57,7 +57,7 @@ def _check(engine) -> AbstractEngine:
         raise ValueError("the faithful Thin-Shell search stops where its intervals close, not at a least-squares "
                          "optimum: it has no derivative to give. Use ThinShell() (default mode) or LM() with fit")
     if isinstance(engine, Robust):
-        raise ValueError("a Robust fit is not the least-squares optimum (it re-weights and rejects positions by "
+        raise TypeError("a Robust fit is not the least-squares optimum (it re-weights and rejects positions by "
                          "thresholds on the data): fit has no derivative to give for it. Fit its inner engine on the "
                          "positions it kept (mask=...) to differentiate that fit")
     return engine
