@@ -25,10 +25,9 @@ prediction residual at that fit is within `REJECT_K` studentised sds returns, al
 the refit; the others are rejected for good. No position rejected: the answer is the plain
 fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 
-`k` is in units of the robust noise sd. Its default, 4, keeps every weight at 1 on clean
-data with a probability of ≈ 99 % per 21-position unit — and a unit whose weights are all 1
-is fitted by exactly the inner engine's problem, so that on clean data the robust fit *is*
-the inner fit (benchmarks/robust.py measures both). Why a wrapper and not a registered
+`k` is in units of the studentised noise sd; the loss acts only on the positions kept, so
+on a unit where nothing is rejected — 98.7–99.7 % of clean 21-position units on
+benchmarks/robust.py — the robust fit *is* the inner fit. Why a wrapper and not a registered
 method: it modifies any compressed-problem engine, and the registry's tables assert the
 least-squares optimum, which a robust fit by design is not.
 """
