@@ -96,6 +96,11 @@ def paired_check(args, pos, res):
     return note, ([] if note else angle_outliers(acc, mag))
 
 
+def position_label(pos, row: int) -> int:
+    """The file's own position number of a row (its `position` column), else the row index."""
+    return int(pos.position_ids[row]) if pos.position_ids is not None else row
+
+
 def add_outliers(diagnostics, more):
     """Merge outlier entries into a calibration's `diagnostics` (a position already listed
     gets the new reason appended), keeping the list in position order and the note."""
@@ -174,7 +179,7 @@ def run(args):
     if bent:
         add_outliers(res.diagnostics, bent)
         print(f"jaxcal calibrate: warning: {len(bent)} position(s) with the field–gravity angle off: "
-              + "; ".join(f"{o['position']} ({o['reason']})" for o in bent), file=sys.stderr)
+              + "; ".join(f"{position_label(pos, o['position'])} ({o['reason']})" for o in bent), file=sys.stderr)
     u = pos.units or "units"
     iu = res.input_units or u  # the biases' (input) units; the output is in the reference's
     label = engine.label + (f" (robust {args.robust})" if args.robust else "")
@@ -199,7 +204,7 @@ def run(args):
           + (f"{cond:.3g}" if cond is not None else "inf"))
     outliers = res.diagnostics.get("outliers") or []
     for o in outliers:
-        print(f"  outlier: position {int(pos.position_ids[o['position']]) if pos.position_ids is not None else o['position']}"
+        print(f"  outlier: position {position_label(pos, o['position'])}"
               f" ({o['reason']})")
     if outliers:
         print(f"  ({res.diagnostics['outlier_note']})")
