@@ -195,14 +195,12 @@ DIP_SPREAD_LIMIT_DEG = 3.0
 
 
 def _gravity_field_angles(acc, mag):
-    """The angle (degrees) between the field and the horizontal plane — gravity (−acc) and
-    the field — per row of calibrated paired readings (NaN where a row is not finite)."""
-    acc = np.asarray(acc, dtype=float)
-    mag = np.asarray(mag, dtype=float)
+    """The inclination seen at each row of calibrated paired readings (degrees; the
+    compass's `compass_setup.dip_angles_deg`), NaN where a row is not finite."""
+    from .compass_setup import dip_angles_deg
+
     with np.errstate(invalid="ignore", divide="ignore"):
-        down = -acc / np.linalg.norm(acc, axis=1, keepdims=True)
-        s = np.sum(down * mag, axis=1) / np.linalg.norm(mag, axis=1)
-    return np.degrees(np.arcsin(np.clip(s, -1.0, 1.0)))
+        return dip_angles_deg(np.asarray(acc, dtype=float), np.asarray(mag, dtype=float))
 
 
 def dip_spread_deg(acc, mag) -> float:
