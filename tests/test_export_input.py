@@ -152,3 +152,36 @@ def test_a_compass_whose_accelerometer_has_no_units_is_refused_by_fusion(compass
     with pytest.raises(InputError, match="Fusion needs"):
         export(load(p), "fusion")
     assert export(load(p), "c").exact  # C keeps the calibration's units
+
+
+# --- calibrations of raw counts (`--input-units counts`) ------------------------------------
+
+COUNTS = {**ACC, "sf_x": 0.00241, "sf_y": 0.00243, "sf_z": 0.00242, "b_x": 33123.0, "b_y": 33275.0, "b_z": 32364.0}
+
+
+def test_a_calibration_of_counts_converts_its_output_not_its_readings(cal_file):
+    cal = load(cal_file(COUNTS, sensor="acc", units="m/s^2", reference=9.81744, input_units="counts"))
+    raw = raw_readings(COUNTS, 9.81744, n=50)  # counts
+    mg = cal.in_units("mg")
+    np.testing.assert_allclose(mg.bias, cal.bias)  # the readings are still counts
+    np.testing.assert_allclose((raw - mg.bias) @ mg.matrix.T, truth(COUNTS, raw) * 1000 / 9.80665, rtol=1e-12)
+    # a calibration of readings in m/s^2 scales its bias instead
+    phys = load(cal_file(ACC, sensor="acc", units="m/s^2", reference=9.81744, name="p.json")).in_units("mg")
+    np.testing.assert_allclose(phys.bias, np.array([ACC[f"b_{a}"] for a in "xyz"]) * 1000 / 9.80665)
+
+
+@pytest.mark.parametrize("fmt", ["ardupilot", "px4"])
+def test_ardupilot_and_px4_refuse_a_calibration_of_counts(cal_file, run_cli, fmt):
+    path = cal_file(COUNTS, sensor="acc", units="m/s^2", reference=9.81744, input_units="counts")
+    err = _one_line_exit_2(run_cli, "export", str(path), "--format", fmt)
+    assert "maps raw counts to m/s^2" in err and "--format c, fusion or json" in err
+
+
+def test_the_c_header_of_a_calibration_of_counts_takes_counts(cal_file, run_cli, tmp_path):
+    path = cal_file(COUNTS, sensor="acc", units="m/s^2", reference=9.81744, input_units="counts")
+    code, out, err = run_cli("export", str(path), "--format", "c")
+    assert code == 0, err
+    raw = raw_readings(COUNTS, 9.81744, n=20)
+    got = _compile_and_run(tmp_path, out, "jaxcal_acc_apply", raw)
+    # float32: a reading of 33 000 counts is held to 0.002 counts (5e-6 m/s^2 after the scale)
+    np.testing.assert_allclose(got, truth(COUNTS, raw), rtol=1e-6, atol=2e-5)

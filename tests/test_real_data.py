@@ -154,6 +154,52 @@ def test_cli_counts_then_apply_gives_mg(write_columns, run_cli, tmp_path):
     assert np.abs(norms - 1000).max() < 5  # mg, to the noise
 
 
+@pytest.mark.parametrize("reference, unit", [(9.80665, "m/s^2"), (1.0, "g"), (1000.0, "mg")])
+def test_the_unit_of_a_counts_calibration_is_the_one_its_reference_is_in(write_columns, run_cli, tmp_path,
+                                                                         reference, unit):
+    # IMU-TK's users give |g| in m/s^2 with counts; the acc_* columns' mg convention says nothing then
+    sim = simulator.simulate(preset="adis16405-random", sensor="acc", seed=8)
+    y = _counts(sim.acc)
+    path = write_columns("counts.csv", {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    out = tmp_path / "c.json"
+    code, stdout, err = run_cli("calibrate", path, "--reference", str(reference), "--input-units", "counts",
+                                "--json", out)
+    assert code == 0, err
+    assert f"reference {reference:g} {unit}, readings in counts" in stdout and f"{unit}/counts" in stdout
+    rec = json.loads(out.read_text())
+    assert rec["units"] == unit
+    norms = np.linalg.norm(np.asarray(model.apply(model.from_dict(rec["params"]), y)), axis=1)
+    assert np.abs(norms / reference - 1).max() < 5e-3
+
+
+def test_a_reference_in_no_known_unit_leaves_a_counts_calibration_without_one(write_columns, run_cli, tmp_path):
+    sim = simulator.simulate(preset="adis16405-random", sensor="acc", seed=8)
+    y = _counts(sim.acc)
+    path = write_columns("counts.csv", {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    out = tmp_path / "c.json"
+    code, _, err = run_cli("calibrate", path, "--reference", "5", "--input-units", "counts", "--json", out)
+    assert code == 0 and "is not the size of |g| or of the Earth's field" in err and "--units" in err
+    assert json.loads(out.read_text())["units"] is None
+    code, _, err = run_cli("calibrate", path, "--reference", "5", "--input-units", "counts", "--units", "g",
+                           "--json", out)
+    assert code == 0 and "--units" not in err  # said: no note
+    assert json.loads(out.read_text())["units"] == "g"
+
+
+def test_acc_columns_in_m_per_s2_are_labelled_m_per_s2_with_a_note(write_columns, run_cli, tmp_path):
+    y = simulator.simulate(preset="adis16405-random", sensor="acc", seed=8).acc * 9.80665 / 1000
+    path = write_columns("ms2.csv", {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    out = tmp_path / "c.json"
+    code, stdout, err = run_cli("calibrate", path, "--reference", "9.80665", "--json", out)
+    assert code == 0 and "not in the mg of the acc_* columns" in err
+    assert "reference 9.80665 m/s^2" in stdout and json.loads(out.read_text())["units"] == "m/s^2"
+    # mg data with the mg reference: no note, the columns' unit
+    path = write_columns("mg.csv", {"acc_x": y[:, 0] * 1000 / 9.80665, "acc_y": y[:, 1] * 1000 / 9.80665,
+                                    "acc_z": y[:, 2] * 1000 / 9.80665})
+    code, _, err = run_cli("calibrate", path, "--reference", "1000", "--json", out)
+    assert code == 0 and "note" not in err and json.loads(out.read_text())["units"] == "mg"
+
+
 # --- 3. identifiability ---------------------------------------------------------------------
 
 def test_near_vertical_turns_are_refused_with_the_parameters_and_the_motion():
@@ -269,6 +315,20 @@ def test_batch_counts_equal_calibrate_counts():
         out_b = np.asarray(model.apply(model.from_vector(r.vector[i]), y))
         assert np.abs(out_b - np.asarray(model.apply(c.params, y))).max() <= 1e-6 * 1000
     assert r.record(0, sensor="acc", units="mg")["input_units"] == "counts"
+
+
+def test_batch_cli_labels_counts_calibrations_by_their_reference(write_columns, run_cli, tmp_path):
+    sims = [simulator.simulate(preset="adis16405-random", sensor="acc", seed=s).acc for s in (7, 8)]
+    ys = [_counts(y, s) for s, y in enumerate(sims)]
+    cols = {"unit": np.repeat([0, 1], [len(y) for y in ys]),
+            **{f"acc_{a}": np.concatenate([y[:, i] for y in ys]) for i, a in enumerate("xyz")}}
+    path = write_columns("units.csv", cols)
+    code, _, err = run_cli("batch", path, "--reference", "9.80665", "--input-units", "counts",
+                           "--out", tmp_path / "r.csv", "--json-dir", tmp_path / "cal")
+    assert code == 0, err
+    for u in (0, 1):
+        rec = json.loads((tmp_path / "cal" / f"{u}.json").read_text())
+        assert rec["units"] == "m/s^2" and rec["input_units"] == "counts"
 
 
 # --- 4. big inputs: row counts in buckets ----------------------------------------------------

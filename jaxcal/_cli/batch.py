@@ -147,6 +147,11 @@ def run(args):
     if inp.dropped:
         print(f"jaxcal batch: skipped {inp.dropped} invalid row(s)", file=sys.stderr)
     ref = parse_reference(args, inp.units)
+    from .calibrate import output_units
+
+    units, units_note = output_units(args, inp.units, ref, inp.sensor)
+    if units_note:
+        print(f"jaxcal batch: note: {units_note}", file=sys.stderr)
     qa = QA(max_rmse=args.max_rmse, max_sigma=args.max_sigma, max_condition=args.max_condition,
             min_per_quadrant=args.min_per_quadrant, max_angle_deg=args.max_angle_deg,
             max_sf_deviation=args.max_sf_deviation, max_bias=args.max_bias)
@@ -176,11 +181,11 @@ def run(args):
         names = _file_names(res.unit)
         fitted = np.flatnonzero(res.fitted)
         for i in fitted:
-            save_json(os.path.join(args.json_dir, names[i] + ".json"), res.record(i, sensor=inp.sensor, units=inp.units))
+            save_json(os.path.join(args.json_dir, names[i] + ".json"), res.record(i, sensor=inp.sensor, units=units))
         print(f"wrote {len(fitted)} calibration JSON file(s) to {args.json_dir}")
     if args.store:
         from ..files import store
 
-        paths = store.add_batch(args.store, res, sensor=inp.sensor, units=inp.units, source=args.input)
+        paths = store.add_batch(args.store, res, sensor=inp.sensor, units=units, source=args.input)
         print(f"stored {len(paths)} passing unit(s) in {args.store}")
     return 0 if ok == n else 1

@@ -36,10 +36,41 @@ def add_arguments(p):
 
 
 def add_units_arguments(p):
+    from ..core.conventions import REFERENCE_RANGES
+
     p.add_argument("--input-units", choices=("counts",), default=None,
                    help="the readings are raw counts (or any unit other than the reference's): the scale factors "
                         "then convert to the reference's units (--reference in physical units, e.g. 1000 mg); "
                         "default: the readings are in the reference's units")
+    p.add_argument("--units", choices=tuple(REFERENCE_RANGES), default=None,
+                   help="the physical unit of --reference and of the calibrated output, written to the JSON "
+                        "(and used by apply and export); default: the unit in which the reference has the size "
+                        "of |g| or of the Earth's field (1000 mg, 9.81 m/s^2, 1 g; 48000 nT, 48 uT, 480 mG, 0.48 G), "
+                        "else the acc_*/mag_* columns' mg/mG")
+
+
+def output_units(args, column_units, reference, sensor):
+    from ..core.conventions import reference_units
+
+    """(unit of the reference and the calibrated output, or None; a note for stderr or None).
+
+    `--units` when given; else the unit that the reference's size names (`reference_units`):
+    with `--input-units counts` the columns say nothing of it, and without, a reference the
+    size of |g| in m/s^2 means the data are in m/s^2 whatever the acc_* columns' convention
+    (mg) says (the reference check passed, so the data's radius matches the reference)."""
+    from ..core.conventions import reference_units
+
+    if getattr(args, "units", None):
+        return args.units, None
+    named = reference_units(float(reference), sensor)
+    if getattr(args, "input_units", None):
+        note = None if named else (f"the reference {reference:g} is not the size of |g| or of the Earth's field in a "
+                                   "unit jaxcal knows: the calibration has no unit (say it with --units)")
+        return named, note
+    if named and column_units and named != column_units:
+        return named, (f"the reference {reference:g} is |g| or the Earth's field in {named}, not in the "
+                       f"{column_units} of the {sensor}_* columns: the calibration is labelled {named} (--units sets it)")
+    return column_units or named, None
 
 
 def add_robust_argument(p):
@@ -180,7 +211,10 @@ def run(args):
         add_outliers(res.diagnostics, bent)
         print(f"jaxcal calibrate: warning: {len(bent)} position(s) with the field–gravity angle off: "
               + "; ".join(f"{position_label(pos, o['position'])} ({o['reason']})" for o in bent), file=sys.stderr)
-    u = pos.units or "units"
+    units, units_note = output_units(args, pos.units, ref, pos.sensor)
+    if units_note:
+        print(f"jaxcal calibrate: note: {units_note}", file=sys.stderr)
+    u = units or "units"
     iu = res.input_units or u  # the biases' (input) units; the output is in the reference's
     label = engine.label + (f" (robust {args.robust})" if args.robust else "")
     state = "converged" if res.converged else "NOT CONVERGED"
@@ -211,6 +245,6 @@ def run(args):
     if args.json:
         # units: the calibrated output's; an IGRF reference also gives the inclination (export's heading errors)
         extra = {} if field is None else {"inclination_deg": field.inclination_deg}
-        save_json(args.json, res.to_json(sensor=pos.sensor, units=pos.units, **extra))
+        save_json(args.json, res.to_json(sensor=pos.sensor, units=units, **extra))
         print(f"wrote {args.json}")
     return 0 if res.converged else 1

@@ -54,11 +54,29 @@ class Sensor:
 
         return model.from_dict(self.record["params"])
 
+    @property
+    def input_units(self) -> str | None:
+        """'counts' when the calibration maps raw counts to `units` (`--input-units counts`)."""
+        return self.record.get("input_units")
+
     def in_units(self, units: str) -> Sensor:
-        """The same calibration with readings and output in `units` (M is dimensionless;
-        the bias and the reference scale)."""
+        """The same calibration with output (and readings) in `units`: M is dimensionless, so
+        the bias and the reference scale; for a calibration of counts the readings stay in
+        counts (so does the bias) and M, which converts them, scales instead."""
         k = factor(self.units, units)
+        if self.input_units:
+            return dataclasses.replace(self, units=units, matrix=self.matrix * k, reference=self.reference * k)
         return dataclasses.replace(self, units=units, bias=self.bias * k, reference=self.reference * k)
+
+    def require_physical_readings(self, target: str) -> None:
+        """Refuse a calibration of counts for a target whose driver corrects readings that are
+        already in physical units (its offsets would be counts written as m/s^2 or gauss)."""
+        if self.input_units:
+            raise InputError(f"this {self.sensor or ''} calibration maps raw {self.input_units} to {self.units} "
+                             f"(input_units: {self.input_units}); {target} corrects readings its driver has already "
+                             f"scaled to physical units, so its offsets would be {self.input_units} taken as "
+                             f"{self.units}. Export --format c, fusion or json (they take raw readings), or calibrate "
+                             "readings in physical units for it")
 
 
 @dataclasses.dataclass(frozen=True)

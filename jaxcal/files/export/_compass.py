@@ -44,14 +44,18 @@ def inclination(cal: Compass, given: float | None) -> tuple[float, str]:
     return inclination_of(cal.acc, given)
 
 
-def triad_in(cal: Compass, which: str, units: str, target: str) -> Sensor:
-    """The compass's `which` ("acc" or "mag") calibration with readings in `units`; one
-    line naming the target when the calibration's own units are not known."""
+def triad_in(cal: Compass, which: str, units: str, target: str, raw_readings: bool = False) -> Sensor:
+    """The compass's `which` ("acc" or "mag") calibration with output in `units`; one
+    line naming the target when the calibration's own units are not known. Unless the
+    target takes `raw_readings` (a formula applied to the sensor's own numbers), a
+    calibration of counts is refused (`Sensor.require_physical_readings`)."""
     s = cal.acc if which == "acc" else cal.mag
     table = ACC_UNITS if which == "acc" else MAG_UNITS
     if s.units not in table:
         raise InputError(f"the compass's {'accelerometer' if which == 'acc' else 'magnetometer'} calibration is in "
                          f"{s.units!r}; {target} needs {', '.join(table)}")
+    if not raw_readings:
+        s.require_physical_readings(target)
     return dataclasses.replace(s.in_units(units), sensor=which)
 
 

@@ -140,6 +140,7 @@ def export(cal, *, instance: int, inclination=None, custom_rotation: bool = Fals
     if isinstance(cal, Compass):
         return _export_compass(cal, instance, inclination, custom_rotation)
     cal = resolve(cal, need_units=True)
+    cal.require_physical_readings("ArduPilot")
     values = {}
     if cal.sensor == "mag":
         cal = cal.in_units("mGauss")

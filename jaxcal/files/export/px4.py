@@ -99,6 +99,7 @@ def export(cal, *, instance: int, inclination=None) -> Export:
     if isinstance(cal, Compass):
         return _export_compass(cal, instance, inclination)
     cal = resolve(cal, need_units=True)
+    cal.require_physical_readings("PX4")
     values = {}
     nm = names(cal.sensor, instance)
     if cal.sensor == "mag":
