@@ -33,35 +33,50 @@ GYRO_GRID = (0.3, 0.5, 1.0, 2.0, 3.0, 5.0)
 ACC_GRID = (2.0, 3.0, 5.0, 10.0, 20.0, 30.0)
 
 
-def fixed_cost(rec, crit, input_units):
+def fixed_cost(rec, crit, input_units, reference=1000.0):
     res = seg.segment_recording(rec, crit=crit)
     if len(res.rows) < MIN_CHOICE_POSITIONS:
         return np.nan
     try:
-        return _cost(res, "acc", 1000.0, input_units)
+        return _cost(res, "acc", reference, input_units)
     except Exception:  # a refused calibration does not count as hand-tuned
         return np.nan
 
 
-def one(path, sensors, counts=None):
+def one(path, sensors, counts=None, reference=1000.0):
+    """`counts`: {"acc": mg per count, "gyro": deg/s per count} of a recording in counts (the
+    fixed thresholds are in mg and deg/s); `reference` |g| in the calibration's units."""
     rec = seg.read_recording(path)
     units = "counts" if counts else None
     sa, sg = (counts["acc"], counts["gyro"]) if counts else (1.0, 1.0)  # fixed thresholds: mg, °/s
     gyro = GYRO_GRID if "gyro" in sensors else (3.0,)
-    default = fixed_cost(rec, Stillness(3.0 / sg, 30.0 / sa), units)
-    grid = {(g, a): fixed_cost(rec, Stillness(g / sg, a / sa), units) for g in gyro for a in ACC_GRID}
+    default = fixed_cost(rec, Stillness(3.0 / sg, 30.0 / sa), units, reference)
+    grid = {(g, a): fixed_cost(rec, Stillness(g / sg, a / sa), units, reference) for g in gyro for a in ACC_GRID}
     (g, a), best = min(((k, v) for k, v in grid.items() if np.isfinite(v)), key=lambda kv: kv[1])
-    choice = choose_multiplier(rec, {"acc": 1000.0}, input_units=units)
-    adaptive = _cost(choice.segment, "acc", 1000.0, units)
+    choice = choose_multiplier(rec, {"acc": reference}, input_units=units)
+    adaptive = _cost(choice.segment, "acc", reference, units)
     return default, best, (g, a), adaptive, choice
+
+
+def row(name, default, best, ga, adaptive, choice):
+    print(f"{name:<34} {default:10.3e} {best:10.3e} {str(ga):>12} {adaptive:10.3e} {choice.multiplier:4g} "
+          f"{str(choice.trim):>5} {str(choice.aux_factor):>5} {len(choice.segment.rows):4d} {adaptive / best:10.3f}")
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--positions", type=int, default=24)
+    ap.add_argument("--real", metavar="FILE.csv", help="a real recording instead of the simulated ones "
+                    "(acc_* and gyro_* columns in counts), e.g. the Xsens log of tests/data/imu_tk_xsens.csv.gz")
+    ap.add_argument("--reference", type=float, default=XSENS["reference"], help="|g| for --real, its units")
+    ap.add_argument("--acc-count", type=float, default=XSENS["acc"], help="mg per acc count of --real (the "
+                    "hand-tuned grid is in mg)")
+    ap.add_argument("--gyro-count", type=float, default=XSENS["gyro"], help="deg/s per gyro count of --real")
     args = ap.parse_args()
     t0 = time.time()
+    if args.real:
+        return real(args)
     print(f"{'recording':<34} {'fixed 3/30':>10} {'best hand':>10} {'(gyro, acc)':>12} {'adaptive':>10} "
           f"{'k':>4} {'trim':>5} {'aux':>5} {'pos':>4} {'adapt/best':>10}")
     ratios = []
@@ -75,10 +90,34 @@ def main():
                 write_recording(path, r, sensors, counts=counts)
                 default, best, ga, adaptive, choice = one(path, sensors, counts)
                 ratios.append(adaptive / best)
-                print(f"seed {seed}, {name:<26} {default:10.3e} {best:10.3e} {str(ga):>12} {adaptive:10.3e} "
-                      f"{choice.multiplier:4g} {str(choice.trim):>5} {str(choice.aux_factor):>5} {len(choice.segment.rows):4d} {adaptive / best:10.3f}")
+                row(f"seed {seed}, {name}", default, best, ga, adaptive, choice)
     print(f"adaptive / best hand-tuned: max {max(ratios):.3f}, median {np.median(ratios):.3f} (goal <= 1.02); "
           f"{time.time() - t0:.0f} s")
+
+
+#: The IMU-TK Xsens log (tests/data/README.md): |g| 9.81744 m/s^2 as IMU-TK's own test; counts
+#: from IMU-TK's fit (0.00241 m/s^2 = 0.2457 mg per count) and its gyro start (6258 counts per rad/s).
+XSENS = {"reference": 9.81744, "acc": 0.2457, "gyro": 180 / np.pi / 6258}
+
+
+def real(args):
+    path = args.real
+    if path.endswith(".gz"):
+        import gzip
+        import shutil
+
+        d = tempfile.mkdtemp()
+        out = os.path.join(d, os.path.basename(path)[:-3])
+        with gzip.open(path, "rb") as fi, open(out, "wb") as fo:
+            shutil.copyfileobj(fi, fo)
+        path = out
+    t0 = time.time()
+    counts = {"acc": args.acc_count, "gyro": args.gyro_count}
+    print(f"{'recording':<34} {'fixed 3/30':>10} {'best hand':>10} {'(gyro, acc)':>12} {'adaptive':>10} "
+          f"{'k':>4} {'trim':>5} {'aux':>5} {'pos':>4} {'adapt/best':>10}")
+    res = one(path, ("gyro", "acc"), counts, args.reference)
+    row(os.path.basename(args.real), *res)
+    print(f"adaptive / best hand-tuned: {res[3] / res[1]:.3f} (goal <= 1.02); {time.time() - t0:.0f} s")
 
 
 if __name__ == "__main__":
