@@ -467,15 +467,42 @@ def test_a_raw_recording_is_refused_with_the_segment_command(write_columns, run_
     assert code == 2 and "jaxcal segment" in err and "--all-rows" in err
 
 
-@pytest.mark.parametrize("sep, named", [("|", "'|' (pipes)"), (" ", "spaces")])
+@pytest.mark.parametrize("sep, named", [("|", "'|' (pipes)"), (":", "colons")])
 def test_a_separator_that_is_not_read_is_named(write_text, sep, named):
-    """A file separated by pipes or blanks reads as one column: the message names the
+    """A file separated by pipes or colons reads as one column: the message names the
     separator, not only the columns it then lacks."""
     y = _sphere()
     text = sep.join(["acc_x", "acc_y", "acc_z"]) + "\n" + "\n".join(sep.join(repr(float(v)) for v in r) for r in y) + "\n"
     with pytest.raises(InputError, match=r"the header is one column: its fields look separated by " + re.escape(named)
-                       + r", and CSV fields are read separated by commas, semicolons or tabs"):
+                       + r", and CSV fields are read separated by commas, semicolons, tabs or blanks"):
         io.read_positions(write_text("sep.csv", text), "acc")
+
+
+@pytest.mark.parametrize("sep", [" ", "  ", "\t ", ","], ids=["space", "spaces", "mixed", "comma"])
+@pytest.mark.parametrize("header", [True, False], ids=["header", "no-header"])
+def test_blank_separated_and_headerless_xyz_files_are_read(write_text, sep, header):
+    """The text dumps of magnetometer loggers and ellipsoid-fit scripts (Magneto, mag_out.txt):
+    three numbers a line, separated by blanks or commas, often without a header."""
+    y = _sphere()
+    lines = ([sep.join("xyz")] if header else []) + [sep.join(repr(float(v)) for v in r) for r in y]
+    pos = io.read_positions(write_text("dump.txt", "\n" + "\n".join(lines) + "\n\n"))
+    np.testing.assert_array_equal(pos.xyz, y)
+    assert pos.sensor is None
+
+
+def test_a_headerless_file_with_other_than_three_numbers_is_refused(write_text):
+    y = _sphere()
+    text = "\n".join(",".join(repr(float(v)) for v in (i, *r)) for i, r in enumerate(y)) + "\n"
+    with pytest.raises(InputError, match=r"the first line holds 4 numbers and no column names.*Add a header row"):
+        io.read_positions(write_text("t.csv", text))
+
+
+def test_a_bad_row_of_a_headerless_file_is_named_by_its_line(write_text):
+    y = _sphere()
+    rows = [" ".join(repr(float(v)) for v in r) for r in y]
+    rows[4] = "1.0 2.0"
+    with pytest.raises(InputError, match=r"line 5 has 2 cells but the header has 3"):
+        io.read_positions(write_text("bad.txt", "\n".join(rows) + "\n"))
 
 
 def test_a_raw_recording_given_to_compass_is_refused_with_the_segment_command(write_columns, run_cli):

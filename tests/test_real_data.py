@@ -212,6 +212,11 @@ def test_near_vertical_turns_are_refused_with_the_parameters_and_the_motion():
         jaxcal.calibrate(y, FIELD)
     msg = str(e.value)
     assert "do not determine" in msg and "b_z" in msg and "z axis" in msg and "--prior datasheet" in msg
+    # in counts the data sheet's prior (mg / mG) cannot apply: the refusal does not offer it
+    with pytest.raises(InputError) as e:
+        jaxcal.calibrate(_counts(y), FIELD, input_units="counts")
+    msg = str(e.value)
+    assert "do not determine" in msg and "b_z" in msg and "z axis" in msg and "prior" not in msg
 
 
 def test_a_25_degree_cap_is_refused():

@@ -170,7 +170,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
             lo, hi = (jnp.asarray(_intervals_scaled(x, k)) for x in (lo, hi))
     prior = _resolve_prior(prior, sensor, reference)
     cal = fit_checked(y, reference, engine, noise_sd=noise_sd, init=init_v, intervals=(lo, hi), warn=warn,
-                      prior=prior, rows=rows)
+                      prior=prior, rows=rows, prior_possible=input_units is None)
     return cal if input_units is None else _to_input_units(cal, k, input_units)
 
 
@@ -210,11 +210,14 @@ def _resolve_prior(prior, sensor, reference):
 
 
 def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, intervals=(None, None),
-                warn: bool = True, prior=None, refuse: bool = True, rows: int | None = None) -> Calibration:
+                warn: bool = True, prior=None, refuse: bool = True, rows: int | None = None,
+                prior_possible: bool = True) -> Calibration:
     """`calibrate` on input already checked by the caller (`checks.check_inputs`, a float
     reference, `checks.check_noise_sd`): the posterior calls this, so that one call checks once.
     Refuses (`InputError`) data that do not determine the parameters (`checks.check_identifiable`)
-    unless `prior` = (name, `Prior`) is given: then the MAP estimate (`prior_fit`)."""
+    unless `prior` = (name, `Prior`) is given: then the MAP estimate (`prior_fit`); the refusal
+    suggests the prior unless not `prior_possible` (readings in counts: the data sheet's
+    tolerances are in mg / mG)."""
     lo, hi = intervals
     out, sm, rel_before, rel_after, z = _fit(y, reference, jnp.nan if noise_sd is None else float(noise_sd), init,
                                              lo, hi, engine, rows)
@@ -236,7 +239,7 @@ def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, interv
             raise InputError(f"even with the {prior_name} prior the fit ends at {'; '.join(wrong)}: no calibration "
                              f"from these data. {checks._motion_hint(ident['not_determined'] or ['sf_z']).capitalize()}")
     elif refuse:  # (the posterior refuses by its own density's mode, with its own cause: issue 18)
-        checks.check_identifiable(ident, v, centre, radius)
+        checks.check_identifiable(ident, v, centre, radius, hint_prior=prior_possible)
     reason = engine.reason(out.status)
     converged = st.name(out.status) == "converged"
     noise = float(sm["noise_sd"])

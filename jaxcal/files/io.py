@@ -52,7 +52,7 @@ class Table:
             for sep, name in _UNREAD_DELIMITERS.items():
                 if sep in self.header[0].strip():
                     return (f"{text}; the header is one column: its fields look separated by {name}, and CSV "
-                            "fields are read separated by commas, semicolons or tabs")
+                            "fields are read separated by commas, semicolons, tabs or blanks")
         return text
 
     def text(self, name) -> np.ndarray:
@@ -93,22 +93,49 @@ _OTHER_DELIMITERS = {";": "semicolon", "\t": "tab"}
 
 
 #: Separators that are not read, named when a header comes out as one column.
-_UNREAD_DELIMITERS = {"|": "'|' (pipes)", " ": "spaces", ":": "colons"}
+_UNREAD_DELIMITERS = {"|": "'|' (pipes)", ":": "colons"}
 
 
-def _delimiter(first_line: str) -> str:
+def _delimiter(first_line: str) -> str | None:
+    """The field separator the first line uses; None: runs of blanks (spaces or tabs mixed)."""
     if "," in first_line:
         return ","
     for d in _OTHER_DELIMITERS:
         if d in first_line:
             return d
+    if len(first_line.split()) > 1 and not any(d in first_line for d in _UNREAD_DELIMITERS):
+        return None
     return ","
+
+
+def _number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return bool(cell.strip())
+
+
+def _headerless(path, first_line: str, delimiter) -> bool:
+    """True when the first line is data, not names: a file of three numbers a row (what
+    magnetometer loggers and ellipsoid-fit scripts write) is x, y, z. Numbers in any other
+    count are refused: which column is which cannot be guessed."""
+    cells = first_line.split(delimiter)
+    if not all(_number(c) for c in cells):
+        return False
+    if len(cells) != 3:
+        raise InputError(f"{path}: the first line holds {len(cells)} numbers and no column names; a file without "
+                         "a header is read as x,y,z when it has three columns. Add a header row naming the columns "
+                         "(x,y,z, or acc_x,acc_y,acc_z and mag_x,mag_y,mag_z, t, position)")
+    return True
 
 
 def read_table(path) -> Table:
     """Read a CSV file with a header row; checks that every row has as many cells as the header.
     Fields are separated by commas, or by semicolons or tabs when the header has one of those
-    and no comma; numbers take a decimal point; blank lines are skipped."""
+    and no comma, or else by runs of blanks (the `x y z` text dumps of Magneto and most
+    ellipsoid-fit scripts); numbers take a decimal point; blank lines are skipped. A file whose
+    first line is three numbers has no header: it is read as `x,y,z` (see `_headerless`)."""
     path = os.fspath(path)
     if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
@@ -117,9 +144,13 @@ def read_table(path) -> Table:
         # otherwise stick to the first column name.
         with open(path, newline="", encoding="utf-8-sig") as f:
             text = f.read()
-        delimiter = _delimiter(text.split("\n", 1)[0])
-        if '"' not in text:  # no quoting: split with str methods, not the csv module (issue 14: big logs)
+        first = text.lstrip("\r\n").split("\n", 1)[0]
+        delimiter = _delimiter(first)
+        if '"' not in text or _headerless(path, first, delimiter):
+            # no quoting: split with str methods, not the csv module (issue 14: big logs)
             return _split_table(path, text, delimiter)
+        if delimiter is None:
+            raise InputError(f"{path}: fields separated by blanks with quoted cells; save it as a CSV with commas")
         with open(path, newline="", encoding="utf-8-sig") as f:
             reader = csv.reader(f, delimiter=delimiter)
             header = next(reader, None)
@@ -146,14 +177,21 @@ def read_table(path) -> Table:
 
 def _split_table(path, text, delimiter=",") -> Table:
     """`read_table` of a CSV without quotes: the same rows, cells, line numbers and errors,
-    by str.split (≈ 5× faster than the csv module on a 16 000-row log)."""
+    by str.split (≈ 5× faster than the csv module on a 16 000-row log). `delimiter` None:
+    runs of blanks."""
     lines = text.splitlines()
-    if not lines:
+    skip = 0
+    while skip < len(lines) and not lines[skip].strip():
+        skip += 1  # blank lines before the header
+    if skip == len(lines):
         raise InputError(f"{path}: the file is empty; expected a header row such as x,y,z")
-    header = [h.strip() for h in lines[0].split(delimiter)]
+    if _headerless(path, lines[skip], delimiter):
+        header, start = ["x", "y", "z"], skip
+    else:
+        header, start = [h.strip() for h in lines[skip].split(delimiter)], skip + 1
     rows, numbers = [], []
     n = len(header)
-    for k, line in enumerate(lines[1:], start=2):
+    for k, line in enumerate(lines[start:], start=start + 1):
         cells = line.split(delimiter)
         if len(cells) != n:
             if not line.strip(delimiter).strip():
