@@ -355,3 +355,16 @@ def test_files_of_different_lengths_in_one_bucket_compile_once():
     r = calibrate_batch([sims[0].acc], 1000.0)
     v = np.asarray(model.to_vector(first.params))
     assert np.abs((r.vector[0] - v) / np.r_[np.ones(6), np.full(3, 1000.0)]).max() <= 1e-10
+
+
+@pytest.mark.parametrize("gravity, field, units", [(1000.0, 481.25, ("mg", "mG")), (9.80665, 47.9, ("m/s^2", "uT")),
+                                                   (1.0, 0.479, ("g", "G")), (1.0, 47900.0, ("g", "nT")),
+                                                   (1000.0, 2000.0, ("mg", "mG"))])
+def test_a_compass_is_labelled_in_the_units_its_references_are_in(gravity, field, units):
+    # a compass session in m/s^2 and uT was written as mg / mG, and exported scaled by 1/100
+    from types import SimpleNamespace
+
+    from jaxcal._cli.compass import compass_units
+
+    fit = SimpleNamespace(compass=SimpleNamespace(gravity=np.float64(gravity), field=np.float64(field)))
+    assert compass_units(fit) == units  # a lab field no unit names: the mag_* columns' mG

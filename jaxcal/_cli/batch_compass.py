@@ -191,6 +191,7 @@ def run(args):
 
     from ..apps.compass import CHI2_LIMIT
     from ..apps.compass_batch import BATCH_COLUMNS, HEADING_SD_LIMIT_DEG, fit_compass_batch
+    from .compass import compass_units
     from ..errors import InputError
     from ..files.compass_json import save_compass
     from ..files.io import write_csv
@@ -243,8 +244,10 @@ def run(args):
                 f = res.unit_fit(j, acc[j], mag[j])
             except InputError:  # refused as fit_compass refuses it
                 continue
+            acc_units, mag_units = compass_units(f)
             save_compass(os.path.join(args.json_dir, names[i] + ".json"),
-                         f.to_json(unit=str(inp.unit[i]), flags=rows[int(i)]["flags"]))
+                         f.to_json(acc_units=acc_units, mag_units=mag_units, unit=str(inp.unit[i]),
+                                   flags=rows[int(i)]["flags"]))
             written += 1
         print(f"wrote {written} compass JSON file(s) to {args.json_dir}")
     return 0 if not flagged else 1

@@ -131,12 +131,26 @@ def run(args):
         print(f"jaxcal compass: warning: {w.message}", file=sys.stderr)
     print_summary(fit, path)
     if args.json:
-        save_compass(args.json, fit.to_json())
+        units = compass_units(fit)
+        if units != ("mg", "mG"):
+            print(f"jaxcal compass: note: the references are |g| in {units[0]} and the field in {units[1]} "
+                  "(by their size): the JSON is labelled so", file=sys.stderr)
+        save_compass(args.json, fit.to_json(acc_units=units[0], mag_units=units[1]))
         print(f"wrote {args.json}")
     return 0 if fit.converged else 1
 
 
 # --- options shared with `jaxcal batch --compass` ----------------------------------------
+
+def compass_units(fit) -> tuple[str, str]:
+    """The units of a compass fit's accelerometer and magnetometer: those in which |g| and the
+    field (given, or estimated with `auto`) have their size (`conventions.reference_units`:
+    9.81 is m/s^2, 48 is uT), else the mg and mG of the acc_*/mag_* columns."""
+    from ..core.conventions import reference_units
+
+    return (reference_units(float(fit.compass.gravity), "acc") or "mg",
+            reference_units(float(fit.compass.field), "mag") or "mG")
+
 
 def mag_field(text, place=None):
     """--mag-reference: "auto", or |B| in mG (`place`: the IGRF field and its description,
