@@ -61,7 +61,7 @@ def run(args):
     from ..core.model import PARAM_KEYS
     from ..errors import InputError
     from ..files.io import read_positions, save_json
-    from .calibrate import parse_reference
+    from .calibrate import output_units, parse_reference
 
     if args.plot and importlib.util.find_spec("matplotlib") is None:
         raise InputError("--plot needs matplotlib: pip install 'jaxcal[plot]' (or leave out --plot)")
@@ -69,6 +69,9 @@ def run(args):
     if pos.dropped:
         print(f"jaxcal posterior: skipped {pos.dropped} invalid row(s)", file=sys.stderr)
     ref = parse_reference(args, pos.units)
+    units, units_note = output_units(args, pos.units, ref, pos.sensor)
+    if units_note:
+        print(f"jaxcal posterior: note: {units_note}", file=sys.stderr)
     k = args.samples_per_position
     if k is not None and k < 1:
         raise InputError(f"--samples-per-position must be a positive integer, got {k}")
@@ -78,7 +81,7 @@ def run(args):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         post = posterior(pos.xyz, ref, method=args.method, noise_sd=args.noise_sd, walkers=args.walkers,
-                         steps=args.steps, seed=args.seed, sensor=pos.sensor, units=pos.units,
+                         steps=args.steps, seed=args.seed, sensor=pos.sensor, units=units,
                          samples_per_position=k if k is not None else file_k, prior=args.prior,
                          progress=args.progress)
     flags = set(post.summary["flags"])
@@ -86,7 +89,7 @@ def run(args):
         kind = "flag" if str(w.message) in flags else "warning"
         print(f"jaxcal posterior: {kind}: {w.message}", file=sys.stderr)
     s = post.summary
-    u = pos.units or "units"
+    u = units or "units"
     print(f"{pos.path}: {len(pos.xyz)} positions, sensor {pos.sensor}, reference {ref:g} {u}, method {args.method}")
     print(f"  {'parameter':<13} {'mean':>12} {'sd':>10} {'95% interval':>27} {'Laplace sd':>10}")
     for k in PARAM_KEYS:
