@@ -231,7 +231,8 @@ def run(args):
         unit = "deg" if k.endswith("_deg") else ((f"{u}/{iu}" if res.input_units else "") if k.startswith("sf") else iu)
         crb = res.crb_sd.get(k)
         print(f"  {k:<13} {d[k]:>12.6g} {unit:<4}" + (f"  (CRB sd {crb:.2g})" if crb is not None else no_crb))
-    print(f"  sigma {res.sigma_before:.6g} -> {res.sigma_after:.6g} {u}^2;  RMSE {res.rmse_before:.4g} -> {res.rmse_after:.4g} {u}")
+    u2 = f"({u})^2" if "/" in u else f"{u}^2"
+    print(f"  sigma {res.sigma_before:.6g} -> {res.sigma_after:.6g} {u2};  RMSE {res.rmse_before:.4g} -> {res.rmse_after:.4g} {u}")
     cond = res.diagnostics["condition_number"]
     noise = f"{res.noise_sd:.3g} {iu}" if math.isfinite(res.noise_sd) else "n/a (no residual degrees of freedom)"
     print(f"  noise sd {noise} ({res.noise_sd_source}); Jacobian condition number "
