@@ -81,6 +81,11 @@ def test_reference_message_names_the_units_of_data_and_reference():
     msg = str(e.value)
     assert "radius of the sphere fitted to the data is 48" in msg
     assert "data look like mG" in msg and "reference like gauss" in msg and "--input-units counts" in msg
+    # a radius that is |g| or the field in no unit (an HMC5883L's counts at some gain) is said to be counts
+    with pytest.raises(InputError) as e:
+        jaxcal.calibrate(y * 189.6 / FIELD, 47.8)
+    msg = str(e.value)
+    assert "data look like raw counts" in msg and "reference like µT" in msg and "--input-units counts" in msg
 
 
 def test_sphere_fits_vectorised_with_a_mask():

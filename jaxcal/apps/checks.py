@@ -12,18 +12,24 @@ from ..core.conventions import MIN_POSITIONS
 from ..core.diagnostics import MIN_PER_QUADRANT, PLANARITY_LIMIT, REFERENCE_TOLERANCE
 from ..errors import InputError
 
+#: What a magnitude (a fitted radius or a reference) looks like: the ranges of |g| and of the
+#: Earth's field (22–67 µT) in each unit, the ADIS16405's accelerometer codes first (their
+#: 300 overlaps a weak field in mG).
 _KNOWN_MAGNITUDES = [
-    (1.0, "g (gravity in g)"), (9.80665, "m/s² (gravity)"), (1000.0, "mg (gravity)"),
-    (0.5, "gauss (Earth field 0.25–0.65 G)"), (500.0, "mG (Earth field 250–650 mG)"),
-    (50.0, "µT (Earth field 25–65 µT)"), (50000.0, "nT (Earth field 25 000–65 000 nT)"),
-    (1000.0 / 3.33, "raw ADIS16405 accelerometer codes (3.33 mg/LSB)"),
+    (285.0, 316.0, "raw ADIS16405 accelerometer codes (3.33 mg/LSB)"),
+    (0.85, 1.15, "g (gravity in g)"), (8.5, 11.0, "m/s² (gravity)"), (850.0, 1150.0, "mg (gravity)"),
+    (0.2, 0.7, "gauss (Earth field 0.25–0.65 G)"), (200.0, 700.0, "mG (Earth field 250–650 mG)"),
+    (20.0, 70.0, "µT (Earth field 25–65 µT)"), (20000.0, 70000.0, "nT (Earth field 25 000–65 000 nT)"),
 ]
 
 
 def guess_units(magnitude: float) -> str:
-    """What units a magnitude looks like (a fitted sphere radius, or a reference)."""
-    best = min(_KNOWN_MAGNITUDES, key=lambda kv: abs(math.log(magnitude / kv[0])))
-    return best[1]
+    """What units a magnitude looks like (a fitted sphere radius, or a reference); a size
+    that is |g| or the Earth's field in no unit is said to be so (raw counts, most likely)."""
+    for lo, hi, label in _KNOWN_MAGNITUDES:
+        if lo <= magnitude <= hi:
+            return label
+    return "raw counts (|g| or the Earth's field in no unit)"
 
 
 #: `input_units` values that mean "the readings are not in the reference's units": the
