@@ -8,28 +8,27 @@ import math
 
 import numpy as np
 
-from ..core.conventions import MIN_POSITIONS
+from ..core.conventions import MIN_POSITIONS, reference_units
 from ..core.diagnostics import MIN_PER_QUADRANT, PLANARITY_LIMIT, REFERENCE_TOLERANCE
 from ..errors import InputError
 
-#: What a magnitude (a fitted radius or a reference) looks like: the ranges of |g| and of the
-#: Earth's field (22–67 µT) in each unit, the ADIS16405's accelerometer codes first (their
-#: 300 overlaps a weak field in mG).
-_KNOWN_MAGNITUDES = [
-    (285.0, 316.0, "raw ADIS16405 accelerometer codes (3.33 mg/LSB)"),
-    (0.85, 1.15, "g (gravity in g)"), (8.5, 11.0, "m/s² (gravity)"), (850.0, 1150.0, "mg (gravity)"),
-    (0.2, 0.7, "gauss (Earth field 0.25–0.65 G)"), (200.0, 700.0, "mG (Earth field 250–650 mG)"),
-    (20.0, 70.0, "µT (Earth field 25–65 µT)"), (20000.0, 70000.0, "nT (Earth field 25 000–65 000 nT)"),
-]
+#: How a message names the unit a magnitude is in (`conventions.REFERENCE_RANGES`); the
+#: ADIS16405's accelerometer codes (3.33 mg/LSB: |g| ≈ 300) are tried first, as their 300
+#: overlaps a weak field in mG.
+_ADIS_CODES = (285.0, 316.0, "raw ADIS16405 accelerometer codes (3.33 mg/LSB)")
+_UNIT_LABELS = {"g": "g (gravity in g)", "m/s^2": "m/s² (gravity)", "mg": "mg (gravity)",
+                "G": "gauss (Earth field 0.25–0.65 G)", "mG": "mG (Earth field 250–650 mG)",
+                "uT": "µT (Earth field 25–65 µT)", "nT": "nT (Earth field 25 000–65 000 nT)"}
 
 
 def guess_units(magnitude: float) -> str:
     """What units a magnitude looks like (a fitted sphere radius, or a reference); a size
     that is |g| or the Earth's field in no unit is said to be so (raw counts, most likely)."""
-    for lo, hi, label in _KNOWN_MAGNITUDES:
-        if lo <= magnitude <= hi:
-            return label
-    return "raw counts (|g| or the Earth's field in no unit)"
+    lo, hi, label = _ADIS_CODES
+    if lo <= magnitude <= hi:
+        return label
+    unit = reference_units(magnitude)
+    return _UNIT_LABELS[unit] if unit else "raw counts (|g| or the Earth's field in no unit)"
 
 
 #: `input_units` values that mean "the readings are not in the reference's units": the
