@@ -8,15 +8,21 @@ A *session block* is a fenced block whose first line starts with `$ `: each `$ C
 line is followed by what the command prints (stdout and stderr, as a terminal shows them).
 All session blocks run in order, in one scratch directory that holds copies of the bundled
 `data/adis16405_*.csv` (as the README says) and links to `examples/` and `benchmarks/`, so
-a later block may use a file an earlier one wrote. Comparison is exact except for timings: a number followed by a unit of time (s, ms,
-µs, us, min; also per unit, "s/unit") is masked, and so is anything a block's directive
-masks. A directive is an HTML comment on the line before the block:
+a later block may use a file an earlier one wrote. Comparison is exact for the text and to a
+relative 1e-5 for the numbers in it (the last digits of a float differ between CPUs and
+library builds; a number printed to six digits may round the other way), except for
+timings: a number followed by a unit of time (s, ms, µs, us, min; also per unit, "s/unit")
+is masked, and so is anything a block's directive masks. A directive is an HTML comment on
+the line before the block:
 
 * `<!-- readme: bench -->` — a benchmark (so is every block that runs `python benchmarks/`):
   its numbers are timings and ratios on a noisy machine, so it is regenerated with
   `--update --bench` and not compared (the check only makes sure the script exists);
 * `<!-- readme: mask REGEX -->` — mask what REGEX matches in this block (e.g. a column of
-  milliseconds).
+  milliseconds);
+* `<!-- readme: rtol X -->` — compare this block's numbers to a relative X (sampler output:
+  an MCMC chain follows the last bits of every log-density, so its means and quantiles move
+  by their Monte-Carlo error from one CPU to another).
 """
 
 from __future__ import annotations
@@ -33,7 +39,9 @@ import tempfile
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 TIME = re.compile(r"\d+(?:\.\d+)?(?:e[+-]?\d+)?(?=\s*(?:s|ms|µs|us|min)(?:/unit)?\b)")
-DIRECTIVE = re.compile(r"<!--\s*readme:\s*(bench|mask\s+(.+?))\s*-->")
+DIRECTIVE = re.compile(r"<!--\s*readme:\s*(bench|mask\s+(.+?)|rtol\s+(\S+))\s*-->")
+NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
+RTOL = 1e-5
 
 
 class Block:
@@ -41,6 +49,7 @@ class Block:
         self.start, self.end, self.lines = start, end, lines  # README line indices of the fences
         self.bench = directive == "bench" or any(c.startswith("python benchmarks/") for c in self.commands())
         self.mask = re.compile(directive.split(None, 1)[1]) if directive and directive.startswith("mask") else None
+        self.rtol = float(directive.split()[1]) if directive and directive.startswith("rtol") else RTOL
 
     def commands(self) -> list[str]:
         return [line[2:] for line in self.lines if line.startswith("$ ")]
@@ -54,6 +63,17 @@ class Block:
                     line = self.mask.sub("<masked>", line)
             out.append(line.rstrip())
         return out
+
+
+def same(want: str, got: str, rtol: float) -> bool:
+    """The lines agree: the same text around the numbers, and the numbers within `rtol`."""
+    if NUMBER.sub("#", want) != NUMBER.sub("#", got):
+        return False
+    for a, b in zip(NUMBER.findall(want), NUMBER.findall(got)):
+        x, y = float(a), float(b)
+        if abs(x - y) > rtol * max(abs(x), abs(y)):
+            return False
+    return True
 
 
 def blocks(text: str) -> list[Block]:
@@ -113,9 +133,9 @@ def check(text: str | None = None) -> list[str]:
                         problems.append(f"README line {b.start + 2}: {script.group(1)} does not exist")
                 continue
             want, got = b.normalised(b.lines), b.normalised(run(b, cwd, env))
-            if want != got:
+            if len(want) != len(got) or not all(same(w, g, b.rtol) for w, g in zip(want, got)):
                 first = next(i for i, (w, g) in enumerate(zip(want + [""] * len(got), got + [""] * len(want)))
-                             if w != g)
+                             if not same(w, g, b.rtol))
                 problems.append(f"README line {b.start + 2 + first}: the block of `{b.commands()[0]}` is stale:\n"
                                 f"  README: {(want + [''])[min(first, len(want))]!r}\n"
                                 f"  now:    {(got + [''])[min(first, len(got))]!r}\n"
