@@ -101,16 +101,19 @@ XSENS = {"reference": 9.81744, "acc": 0.2457, "gyro": 180 / np.pi / 6258}
 
 
 def real(args):
-    path = args.real
-    if path.endswith(".gz"):
-        import gzip
-        import shutil
+    if not args.real.endswith(".gz"):
+        return real_file(args, args.real)
+    import gzip
+    import shutil
 
-        d = tempfile.mkdtemp()
-        out = os.path.join(d, os.path.basename(path)[:-3])
-        with gzip.open(path, "rb") as fi, open(out, "wb") as fo:
+    with tempfile.TemporaryDirectory() as d:
+        out = os.path.join(d, os.path.basename(args.real)[:-3])
+        with gzip.open(args.real, "rb") as fi, open(out, "wb") as fo:
             shutil.copyfileobj(fi, fo)
-        path = out
+        return real_file(args, out)
+
+
+def real_file(args, path):
     t0 = time.time()
     counts = {"acc": args.acc_count, "gyro": args.gyro_count}
     print(f"{'recording':<34} {'fixed 3/30':>10} {'best hand':>10} {'(gyro, acc)':>12} {'adaptive':>10} "
