@@ -50,8 +50,6 @@ def add_units_arguments(p):
 
 
 def output_units(args, column_units, reference, sensor):
-    from ..core.conventions import reference_units
-
     """(unit of the reference and the calibrated output, or None; a note for stderr or None).
 
     `--units` when given; else the unit that the reference's size names (`reference_units`):
