@@ -20,6 +20,9 @@ Printed:
   the displaced ones;
 * clean units: max |robust − LM| / CRB sd over all parameters and units (goal ≤ 1e-6) and
   the fraction of positions flagged (goal ≤ 1 %).
+
+Both for the noise sd unknown (the robust fit's own scale, on its 9–12 degrees of freedom)
+and given (`calibrate(noise_sd=...)`, `--noise-sd`: the true sd of a position mean here).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ jax.config.update("jax_enable_x64", True)
 from jaxcal.apps.calibration import OUTLIER_K  # noqa: E402
 from jaxcal.core import diagnostics as dg  # noqa: E402
 from jaxcal.core import engines, model  # noqa: E402
+from jaxcal.core import problem as pb  # noqa: E402
 from jaxcal.core.engines import robust as rb  # noqa: E402
 from jaxcal.sim import simulator  # noqa: E402
 
@@ -81,6 +85,12 @@ def main():
     def fitter(engine):
         return jax.jit(jax.vmap(lambda y: engines.solve(engine, y, ref).vector))
 
+    def fitter_known(engine):  # the noise sd given, as `calibrate(noise_sd=...)` / --noise-sd pass it
+        def one(y):
+            mask = jnp.ones(y.shape[0], bool)
+            return engine.run_kept(y, pb.compress(y, ref, mask), None, None, pos_sd)[0].vector
+        return jax.jit(jax.vmap(one))
+
     @jax.jit
     @jax.vmap
     def zscores(v, y):
@@ -89,30 +99,33 @@ def main():
     # The bound of the positions that were not displaced: what a fit that rejects the
     # outliers can reach (the displaced positions carry no information).
     crb = np.asarray(jax.jit(jax.vmap(lambda v, y, m: dg.crb_sd(v, y, ref, pos_sd, m)))(truth, clean, ~displaced))
-    f_lm, f_rob = fitter(lm), fitter(rob)
-    for f in (f_lm, f_rob):  # warm-up (compile)
+    fits = {"lm": fitter(lm), "robust": fitter(rob), "robust, noise sd given": fitter_known(rob)}
+    for f in fits.values():  # warm-up (compile)
         jax.block_until_ready(f(bad[:2]))
     res = {}
-    for name, f in (("lm", f_lm), ("robust", f_rob)):
+    for name, f in fits.items():
         for kind, y in (("clean", clean), ("displaced", bad)):
             t = time.perf_counter()
             v = np.asarray(jax.block_until_ready(f(jnp.asarray(y))))
             res[name, kind] = (v, time.perf_counter() - t)
     within = lambda v: np.all(np.abs(v - truth) <= 3 * crb, axis=1)
-    lm_in, rob_in = within(res["lm", "displaced"][0]), within(res["robust", "displaced"][0])
+    lm_in = within(res["lm", "displaced"][0])
     print(f"{a.units} units, 21 positions, 1–3 displaced by 10–50 sd; robust = {rob.label}")
-    print(f"displaced: within 3 CRB sd of the truth: LM {lm_in.mean():.1%}, robust {rob_in.mean():.1%}")
-    if (~lm_in).any():
-        print(f"  where LM is not ({int((~lm_in).sum())} units): robust within in {rob_in[~lm_in].mean():.1%} (goal >= 95 %)")
-    z = np.abs(np.asarray(zscores(jnp.asarray(res["robust", "displaced"][0]), jnp.asarray(bad)))) > OUTLIER_K
-    print(f"  outlier flags at the robust fit: {np.sum(z & displaced) / displaced.sum():.1%} of the displaced "
-          f"positions found, {np.sum(z & ~displaced) / (~displaced).sum():.2%} of the others flagged")
-    dv = np.abs(res["robust", "clean"][0] - res["lm", "clean"][0]) / crb
-    zc = np.abs(np.asarray(zscores(jnp.asarray(res["robust", "clean"][0]), jnp.asarray(clean)))) > OUTLIER_K
-    print(f"clean: max |robust - LM| / CRB sd {dv.max():.2g} (goal <= 1e-6); units with any difference > 1e-6: "
-          f"{np.mean(dv.max(axis=1) > 1e-6):.1%}; positions flagged {zc.mean():.2%} (goal <= 1 %)")
-    print(f"time (warm, {a.units} units): LM {res['lm', 'displaced'][1]:.2f} s, robust {res['robust', 'displaced'][1]:.2f} s")
-
+    print(f"displaced: LM within 3 CRB sd of the truth in {lm_in.mean():.1%} of units")
+    for name in ("robust", "robust, noise sd given"):
+        rob_in = within(res[name, "displaced"][0])
+        print(f"{name}:")
+        if (~lm_in).any():
+            print(f"  displaced, where LM is not ({int((~lm_in).sum())} units): within 3 CRB sd in "
+                  f"{rob_in[~lm_in].mean():.1%} (goal >= 95 %)")
+        z = np.abs(np.asarray(zscores(jnp.asarray(res[name, "displaced"][0]), jnp.asarray(bad)))) > OUTLIER_K
+        print(f"  outlier flags at the robust fit: {np.sum(z & displaced) / displaced.sum():.1%} of the displaced "
+              f"positions found, {np.sum(z & ~displaced) / (~displaced).sum():.2%} of the others flagged")
+        dv = np.abs(res[name, "clean"][0] - res["lm", "clean"][0]) / crb
+        zc = np.abs(np.asarray(zscores(jnp.asarray(res[name, "clean"][0]), jnp.asarray(clean)))) > OUTLIER_K
+        print(f"  clean: max |robust - LM| / CRB sd {dv.max():.2g} (goal <= 1e-6); units with any difference "
+              f"> 1e-6: {np.mean(dv.max(axis=1) > 1e-6):.1%}; positions flagged {zc.mean():.2%} (goal <= 1 %)")
+        print(f"  time (warm, {a.units} units): LM {res['lm', 'displaced'][1]:.2f} s, robust {res[name, 'displaced'][1]:.2f} s")
 
 if __name__ == "__main__":
     main()

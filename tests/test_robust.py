@@ -70,6 +70,27 @@ def test_on_clean_data_the_robust_fit_is_the_plain_fit():
         assert b.diagnostics["outliers"] == []
 
 
+def test_a_given_noise_sd_keeps_a_clean_extreme_position_that_the_estimated_scale_rejects():
+    # Seed 385 is the one of seeds 0-399 whose clean position 12 lies in the t tail of the
+    # fit's own scale (9-12 degrees of freedom): rejected without the noise sd; with the true
+    # sd given the test has a normal tail and the robust fit is the plain fit, bit for bit.
+    y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=385).mag
+    plain = _quiet(jaxcal.calibrate, y, FIELD)
+    estimated = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
+    given = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy", noise_sd=POS_SD)
+    assert model.to_dict(estimated.params) != model.to_dict(plain.params)
+    assert model.to_dict(given.params) == model.to_dict(plain.params)
+
+
+def test_a_given_noise_sd_still_rejects_the_displaced_positions():
+    sim, y = _displaced()
+    rob = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy", noise_sd=POS_SD)
+    truth = np.asarray(model.to_vector(sim.truth["mag"]))
+    crb = _crb(sim, np.setdiff1d(np.arange(21), [3, 9, 15]))
+    assert (np.abs(np.asarray(model.to_vector(rob.params)) - truth) / crb).max() <= 3
+    assert sorted(o["position"] for o in rob.diagnostics["outliers"]) == [3, 9, 15]
+
+
 def test_robust_settings_are_checked():
     with pytest.raises(InputError, match="robust must be"):
         jaxcal.calibrate(simulator.simulate(sensor="mag").mag, FIELD, robust="tukey")

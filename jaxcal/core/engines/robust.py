@@ -27,7 +27,8 @@ fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 
 `k` is in units of the studentised noise sd; the loss acts only on the positions kept, so
 on a unit where nothing is rejected — 98.7–99.7 % of clean 21-position units on
-benchmarks/robust.py — the robust fit *is* the inner fit. Why a wrapper and not a registered
+benchmarks/robust.py with the noise estimated, all 300 with the noise sd given (`run_kept`'s
+`noise_sd`, what `calibrate(noise_sd=...)` passes) — the robust fit *is* the inner fit. Why a wrapper and not a registered
 method: it modifies any compressed-problem engine, and the registry's tables assert the
 least-squares optimum, which a robust fit by design is not.
 """
@@ -142,6 +143,18 @@ def weighted_problem(y, problem: pb.Problem, w) -> pb.Problem:
     return problem._replace(L=_linalg.cholesky(_linalg.gram(F)))
 
 
+def _return_z(v, y, ref, mask, w, noise_sd):
+    """The studentised residuals that decide whether a left-out position returns. The scale
+    is the rms of the fit without the left-out positions, on its m − k − 9 degrees of
+    freedom (about 9–12 for 21 positions): its t-distributed tail rejects a clean position
+    in 1–2 % of clean units. With the noise sd known the scale is the larger of the two, so
+    a clean position's residual has a normal tail (a too small given sd cannot make clean
+    positions outliers; a too large one can only let outliers back)."""
+    z, s = standardised_residuals(v, y, ref, mask, w, "rms")
+    noise = jnp.asarray(noise_sd, dtype=y.dtype)
+    return jnp.where(jnp.isfinite(noise) & (noise > 0), z * s / jnp.maximum(s, noise), z)
+
+
 class Robust(AbstractEngine):
     """IRLS with `loss` ('huber' or 'cauchy', tuning `k` in robust noise sds) around `inner`
     (an engine on the compressed problem; not Thin-Shell or the ellipsoid fit), `rounds`
@@ -187,10 +200,12 @@ class Robust(AbstractEngine):
     def run(self, y, problem, init, intervals) -> Solved:
         return self.run_kept(y, problem, init, intervals)[0]
 
-    def run_kept(self, y, problem, init, intervals) -> tuple[Solved, jax.Array]:
+    def run_kept(self, y, problem, init, intervals, noise_sd=math.nan) -> tuple[Solved, jax.Array]:
         """`run`, and the mask of the positions the fit kept (the problem's mask less the
         rejected outliers): what the noise estimate and the CRB of a robust fit are
-        computed on."""
+        computed on. `noise_sd` (per-axis sd of one position, NaN: unknown): when known,
+        a left-out position's residual is judged against the larger of it and the fit's
+        own scale (`_return_z`)."""
         mask = problem.mask
         ref = problem.reference
         first = self.inner.run(y, problem, init, intervals)
@@ -235,7 +250,7 @@ class Robust(AbstractEngine):
         # is within REJECT_K: all at once, then once more from the refit. The others are
         # outliers for good (weight 0: re-weighting alone would let them pull the fit back).
         for _ in range(2):
-            z, _ = standardised_residuals(v, y, ref, mask, w, "rms")
+            z = _return_z(v, y, ref, mask, w, noise_sd)
             back = mask & (w == 0) & (jnp.abs(z) <= jnp.maximum(self.k, REJECT_K))
             w = jnp.where(back, 1.0, w)
             v = jnp.where(jnp.any(back), fit_w(w, v).vector, v)
@@ -282,7 +297,7 @@ def solve_and_summarise(engine, y, reference, mask, noise_sd, problem, init=None
     if not isinstance(engine, Robust):
         out = solve(engine, y, reference, mask=mask, init=init, problem=problem, intervals=intervals)
         return out, summary(out.vector, y, reference, mask, noise_sd, problem)
-    out, kept = engine.run_kept(y, problem, init, intervals)
+    out, kept = engine.run_kept(y, problem, init, intervals, noise_sd)
     sm = summary(out.vector, y, reference, mask, noise_sd, problem)
     on_kept = summary(out.vector, y, reference, kept, noise_sd, pb.compress(y, reference, kept))
     return out, {**sm, **{k: on_kept[k] for k in KEPT_SUMMARY_KEYS}}
