@@ -382,8 +382,9 @@ def _core(engine, has_init, has_intervals):
         radius = pb.sphere_fit(y, mask)[1]
         v0 = pb.initial_vector(y, reference, mask, problem)
         noise = dg.identifiability_noise(v0, out.vector, y, reference, noise_sd, mask)
-        rel0 = dg.identifiability(v0, y, reference, noise, mask, problem, radius)
-        rel1 = dg.identifiability(out.vector, y, reference, noise, mask, problem, radius)
+        # vmapped over the two points: one copy of the program, not two (start-up, issue 13)
+        rel0, rel1 = jax.vmap(lambda v: dg.identifiability(v, y, reference, noise, mask, problem, radius))(
+            jnp.stack([v0, out.vector]))
         # Outliers (issue 14): residuals in units of their noise (the given sd, else robust).
         z, s = _robust.standardised_residuals(out.vector, y, reference, mask)
         z = jnp.where(jnp.isnan(noise_sd), z, z * s / noise_sd)

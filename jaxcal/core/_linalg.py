@@ -9,16 +9,43 @@ them side by side; see `jaxcal.apps.batch`). For one unit they are as exact as L
 (Cholesky and Householder QR are backward stable; `condition_number` is within 3e-4 of an
 SVD here).
 
-Matrices are jnp arrays of static shape; the loops below are Python loops, unrolled at
-trace time.
+Matrices are jnp arrays of static shape. The factorisations' column steps are unrolled at
+trace time, or with `rolled=True` a `lax.fori_loop` (`_steps`): the diagnostics use that,
+so that the CLI's one-unit program is smaller (issue 13).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+from jax import lax
 
 
-def cholesky(A):
+def _steps(n, step, carry, out, rolled, order=lambda i: i, axis=0):
+    """Run step(j, carry) -> (carry, o) for j = order(0), …, order(n − 1); returns the last
+    carry and the o's placed at index j along `axis` of an array like `out` (None: no o's). Unrolled at
+    trace time (the default: straight-line code XLA fuses best, what the solvers' inner loops
+    and the vmapped batch want), or `rolled` into a `lax.fori_loop` (one copy of the step in
+    the program: for code run once per fit, the diagnostics, where the size of the program —
+    what the CLI lowers, compiles and loads at each start — matters more than the loop's
+    overhead)."""
+    if rolled:
+        def body(i, c):
+            carry, acc = c
+            j = order(i)
+            carry, o = step(j, carry)
+            if acc is None:
+                return carry, None
+            return carry, (acc.at[j].set(o) if axis == 0 else acc.at[:, j].set(o))
+
+        return lax.fori_loop(0, n, body, (carry, out))
+    outs = [None] * n
+    for i in range(n):
+        j = order(i)
+        carry, outs[j] = step(j, carry)
+    return carry, None if out is None else jnp.stack(outs, axis=axis)
+
+
+def cholesky(A, rolled: bool = False):
     """Lower-triangular L with L Lᵀ = A, for a symmetric positive *semi*definite A.
 
     Column by column (outer-product form: n steps of vector operations, so the traced
@@ -27,37 +54,36 @@ def cholesky(A):
     holds: what a least-squares compression needs for data that fit a quadric exactly."""
     n = A.shape[0]
     idx = jnp.arange(n)
-    cols = []
-    for j in range(n):
+
+    def step(j, A):
         d = A[j, j]
         ok = d > 0
         col = jnp.where((idx >= j) & ok, A[:, j] / jnp.sqrt(jnp.where(ok, d, 1.0)), 0.0)
-        A = A - col[:, None] * col[None, :]
-        cols.append(col)
-    return jnp.stack(cols, axis=1)
+        return A - col[:, None] * col[None, :], col
+
+    return _steps(n, step, A, jnp.zeros_like(A), rolled, axis=1)[1]
 
 
-def solve_lower(L, b):
+def _substitute(T, b, order, rolled):
+    b = jnp.asarray(b, jnp.result_type(T, b))
+
+    def step(j, b):
+        xj = b[j] / T[j, j]
+        return b - (T[:, j] if b.ndim == 1 else T[:, j][:, None]) * xj, xj
+
+    return _steps(T.shape[0], step, b, jnp.zeros_like(b), rolled, order)[1]
+
+
+def solve_lower(L, b, rolled: bool = False):
     """x with L x = b (L lower-triangular, nonzero diagonal); b may be a vector or a
     matrix of right-hand sides (one per column)."""
-    n = L.shape[0]
-    xs = []
-    for j in range(n):
-        xj = b[j] / L[j, j]
-        b = b - (L[:, j] if b.ndim == 1 else L[:, j][:, None]) * xj
-        xs.append(xj)
-    return jnp.stack(xs)
+    return _substitute(L, b, lambda i: i, rolled)
 
 
-def solve_upper(U, b):
+def solve_upper(U, b, rolled: bool = False):
     """x with U x = b (U upper-triangular, nonzero diagonal); b a vector or a matrix."""
     n = U.shape[0]
-    xs = [None] * n
-    for j in reversed(range(n)):
-        xj = b[j] / U[j, j]
-        b = b - (U[:, j] if b.ndim == 1 else U[:, j][:, None]) * xj
-        xs[j] = xj
-    return jnp.stack(xs)
+    return _substitute(U, b, lambda i: n - 1 - i, rolled)
 
 
 def cho_solve(L, b):
@@ -71,9 +97,9 @@ def spd_solve(A, b):
     return cho_solve(L, b)
 
 
-def inverse_diagonal(A):
+def inverse_diagonal(A, rolled: bool = False):
     """diag(A⁻¹) of a symmetric positive definite A: Σ_k (L⁻¹)_{ki}² with A = L Lᵀ."""
-    Linv = solve_lower(cholesky(A), jnp.eye(A.shape[0], dtype=A.dtype))
+    Linv = solve_lower(cholesky(A, rolled), jnp.eye(A.shape[0], dtype=A.dtype), rolled)
     return jnp.sum(Linv * Linv, axis=0)
 
 
@@ -84,19 +110,22 @@ def adjugate3(A):
     return adj, r0 @ jnp.cross(r1, r2)
 
 
-def qr_r(A):
+def qr_r(A, rolled: bool = False):
     """R (n × n, upper) of A = Q R for an m × n matrix A (m ≥ n), by Householder
     reflections; |R x| = |A x| for every x."""
     m, n = A.shape
     idx = jnp.arange(m)
-    for j in range(n):
+
+    def step(j, A):
         col = jnp.where(idx >= j, A[:, j], 0.0)
         norm = jnp.sqrt(jnp.sum(col * col))
         alpha = jnp.where(A[j, j] >= 0, -norm, norm)
         v = col - jnp.where(idx == j, alpha, 0.0)
         vv = jnp.sum(v * v)
         tau = jnp.where(vv > 0, 2.0 / jnp.where(vv > 0, vv, 1.0), 0.0)
-        A = A - tau * v[:, None] * jnp.sum(v[:, None] * A, axis=0)[None, :]
+        return A - tau * v[:, None] * jnp.sum(v[:, None] * A, axis=0)[None, :], None
+
+    A = _steps(n, step, A, None, rolled)[0]
     return jnp.triu(A[:n])
 
 
@@ -131,15 +160,15 @@ def largest_eigenvalue(S, squarings: int = 6):
     return jnp.sum(v * (S @ v)) / jnp.sum(v * v)
 
 
-def condition_number(A):
+def condition_number(A, rolled: bool = False):
     """2-norm condition number σ_max / σ_min of an m × n matrix A (m ≥ n): R of a QR
     factorisation (same singular values), then the largest eigenvalues of Rᵀ R and of
     R⁻¹ R⁻ᵀ (`largest_eigenvalue`; R is inverted, never Rᵀ R, so nothing squares the
     conditioning). Agrees with an SVD to 1e-6 when the extreme singular values are well
     apart from their neighbours (tests/test_linalg.py) and to 3e-4 on calibration
     Jacobians, where they crowd; never above the true value. ∞ when A is rank deficient."""
-    R = qr_r(A)
-    Rinv = solve_upper(R, jnp.eye(R.shape[1], dtype=A.dtype))
+    R = qr_r(A, rolled)
+    Rinv = solve_upper(R, jnp.eye(R.shape[1], dtype=A.dtype), rolled)
     big = largest_eigenvalue(gram(R))
     small = largest_eigenvalue(gram(Rinv.T))
     cond = jnp.sqrt(big * small)

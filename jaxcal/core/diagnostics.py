@@ -80,7 +80,7 @@ def condition_number(vector, y, reference, mask=None, problem=None):
     (`_linalg.condition_number`: within 3e-4 of an SVD on calibration Jacobians)."""
     problem = pb.compress(y, reference, mask) if problem is None else problem
     J = jax.jacfwd(pb.compressed_residuals)(pb.normalise(vector, reference), problem)
-    return _linalg.condition_number(J)
+    return _linalg.condition_number(J, rolled=True)
 
 
 def residual_sd_factor(vector, y):
@@ -128,7 +128,7 @@ def crb_sd(vector, y, reference, noise_sd, mask=None, problem=None):
     # unit diagonal before factorising, and back.
     F = crb_information(vector, y, reference, noise_sd, mask, problem)
     d = jnp.sqrt(jnp.diagonal(F))
-    return jnp.sqrt(_linalg.inverse_diagonal(F / (d[:, None] * d[None, :]))) / d
+    return jnp.sqrt(_linalg.inverse_diagonal(F / (d[:, None] * d[None, :]), rolled=True)) / d
 
 
 # --- identifiability (issue 14) ------------------------------------------------------------

@@ -87,8 +87,8 @@ def _residuals_and_hat(vector, y, reference, mask, w):
     u = pb.normalise(vector, reference)
     r = jnp.where(mask, res(u), 0.0)
     J = jnp.where(mask[:, None], jax.jacfwd(res)(u), 0.0)
-    L = _linalg.cholesky(_linalg.gram(J * jnp.sqrt(w)[:, None]))
-    return r, _linalg.solve_lower(L, J.T)
+    L = _linalg.cholesky(_linalg.gram(J * jnp.sqrt(w)[:, None]), rolled=True)
+    return r, _linalg.solve_lower(L, J.T, rolled=True)
 
 
 def trimmed_cost_drop(vector, y, reference, mask, subsets):
