@@ -75,7 +75,7 @@ def add_robust_argument(p):
     p.add_argument("--robust", choices=("huber", "cauchy"), default=None,
                    help="a robust fit (IRLS around --method) that outlier positions do not pull; with --noise-sd its "
                         "outlier test has a normal tail (without, it judges by the fit's own scale on "
-                        "few degrees of freedom and rejects a clean position in 1-2 %% of 21-position units)")
+                        "few degrees of freedom and rejects a clean position in about 1 %% of 21-position units)")
 
 
 def engine_from_args(args):

@@ -22,12 +22,13 @@ from jax import lax
 
 def _steps(n, step, carry, out, rolled, order=lambda i: i, axis=0):
     """Run step(j, carry) -> (carry, o) for j = order(0), …, order(n − 1); returns the last
-    carry and the o's placed at index j along `axis` of an array like `out` (None: no o's). Unrolled at
-    trace time (the default: straight-line code XLA fuses best, what the solvers' inner loops
-    and the vmapped batch want), or `rolled` into a `lax.fori_loop` (one copy of the step in
-    the program: for code run once per fit, the diagnostics, where the size of the program —
-    what the CLI lowers, compiles and loads at each start — matters more than the loop's
-    overhead)."""
+    carry and the o's placed at index j along `axis` of an array like `out` (None: no o's).
+
+    Unrolled at trace time (the default: straight-line code XLA fuses best, what the
+    solvers' inner loops and the vmapped batch want), or `rolled` into a `lax.fori_loop`
+    (one copy of the step in the program: for code run once per fit, the diagnostics, where
+    the size of the program — what the CLI lowers, compiles and loads at each start —
+    matters more than the loop's overhead)."""
     if rolled:
         def body(i, c):
             carry, acc = c
@@ -48,8 +49,7 @@ def _steps(n, step, carry, out, rolled, order=lambda i: i, axis=0):
 def cholesky(A, rolled: bool = False):
     """Lower-triangular L with L Lᵀ = A, for a symmetric positive *semi*definite A.
 
-    Column by column (outer-product form: n steps of vector operations, so the traced
-    program stays small). A pivot that is not positive (an exactly singular direction,
+    Column by column (outer-product form: n steps of vector operations). A pivot that is not positive (an exactly singular direction,
     up to rounding) gives a zero column instead of a NaN, so L Lᵀ = A + O(ε|A|) still
     holds: what a least-squares compression needs for data that fit a quadric exactly."""
     n = A.shape[0]

@@ -27,9 +27,9 @@ fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 
 `k` is in units of the studentised noise sd; the loss acts only on the positions kept, so
 on a unit where nothing is rejected — 98.7–99.7 % of clean 21-position units on
-benchmarks/robust.py with the noise estimated, all 300 with the noise sd given (`run_kept`'s
-`noise_sd`, what `calibrate(noise_sd=...)` passes) — the robust fit *is* the inner fit. Why a wrapper and not a registered
-method: it modifies any compressed-problem engine, and the registry's tables assert the
+benchmarks/robust.py with the noise estimated, all 300 with the noise sd given
+(`run_kept`'s `noise_sd`, what `calibrate(noise_sd=...)` passes) — the robust fit *is* the
+inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem engine, and the registry's tables assert the
 least-squares optimum, which a robust fit by design is not.
 """
 
@@ -147,7 +147,7 @@ def _return_z(v, y, ref, mask, w, noise_sd):
     """The studentised residuals that decide whether a left-out position returns. The scale
     is the rms of the fit without the left-out positions, on its m − k − 9 degrees of
     freedom (about 9–12 for 21 positions): its t-distributed tail rejects a clean position
-    in 1–2 % of clean units. With the noise sd known the scale is the larger of the two, so
+    in 0.3–1.3 % of clean 21-position units (benchmarks/robust.py, seeds 0 and 1). With the noise sd known the scale is the larger of the two, so
     a clean position's residual has a normal tail (a too small given sd cannot make clean
     positions outliers; a too large one can only let outliers back)."""
     z, s = standardised_residuals(v, y, ref, mask, w, "rms")
