@@ -480,12 +480,16 @@ def test_a_separator_that_is_not_read_is_named(write_text, sep, named):
 
 @pytest.mark.parametrize("sep", [" ", "  ", "\t ", ","], ids=["space", "spaces", "mixed", "comma"])
 @pytest.mark.parametrize("header", [True, False], ids=["header", "no-header"])
-def test_blank_separated_and_headerless_xyz_files_are_read(write_text, sep, header):
+@pytest.mark.parametrize("lead", ["\n", " \t\n", "\r\n  \r\n"], ids=["blank", "whitespace", "crlf-whitespace"])
+def test_blank_separated_and_headerless_xyz_files_are_read(write_text, sep, header, lead):
     """The text dumps of magnetometer loggers and ellipsoid-fit scripts (Magneto, mag_out.txt):
-    three numbers a line, separated by blanks or commas, often without a header."""
+    three numbers a line, separated by blanks or commas, often without a header, sometimes
+    after lines of blanks (the separator is judged on the first line that holds something:
+    a whitespace-only line once made a blank-separated header one column and a headerless
+    file's first row its header)."""
     y = _sphere()
     lines = ([sep.join("xyz")] if header else []) + [sep.join(repr(float(v)) for v in r) for r in y]
-    pos = io.read_positions(write_text("dump.txt", "\n" + "\n".join(lines) + "\n\n"))
+    pos = io.read_positions(write_text("dump.txt", lead + "\n".join(lines) + "\n\n"))
     np.testing.assert_array_equal(pos.xyz, y)
     assert pos.sensor is None
 

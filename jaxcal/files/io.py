@@ -96,6 +96,17 @@ _OTHER_DELIMITERS = {";": "semicolon", "\t": "tab"}
 _UNREAD_DELIMITERS = {"|": "'|' (pipes)", ":": "colons"}
 
 
+_FIRST_LINE = re.compile(r"^[^\S\n]*\S[^\n]*", re.M)
+
+
+def _first_line(text: str) -> str:
+    """The first line with anything on it: the one `_split_table` takes as the header (or as
+    data), so that the separator is judged on the same line (blank or whitespace-only lines
+    before it are skipped; its line ending is dropped)."""
+    m = _FIRST_LINE.search(text)
+    return "" if m is None else m.group(0).rstrip("\r")
+
+
 def _delimiter(first_line: str) -> str | None:
     """The field separator the first line uses; None: runs of blanks (spaces or tabs mixed)."""
     if "," in first_line:
@@ -144,7 +155,7 @@ def read_table(path) -> Table:
         # otherwise stick to the first column name.
         with open(path, newline="", encoding="utf-8-sig") as f:
             text = f.read()
-        first = text.lstrip("\r\n").split("\n", 1)[0]
+        first = _first_line(text)
         delimiter = _delimiter(first)
         if '"' not in text or _headerless(path, first, delimiter):
             # no quoting: split with str methods, not the csv module (issue 14: big logs)
