@@ -127,5 +127,6 @@ def main():
               f"> 1e-6: {np.mean(dv.max(axis=1) > 1e-6):.1%}; positions flagged {zc.mean():.2%} (goal <= 1 %)")
         print(f"  time (warm, {a.units} units): LM {res['lm', 'displaced'][1]:.2f} s, robust {res[name, 'displaced'][1]:.2f} s")
 
+
 if __name__ == "__main__":
     main()
