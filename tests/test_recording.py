@@ -195,9 +195,15 @@ def test_bad_values_exit_2_with_one_line(run_cli, tmp_path, args, message):
 
 # --- capture -----------------------------------------------------------------------------
 
+#: The bridge's read timeout in the capture tests: a hang guard, not a time goal. A live
+#: emulator sends its next frame long before it; the CLI's 2 s default failed one run on a
+#: loaded machine (a worker replaced after an XLA crash: "no valid frame ... for 2 s").
+CAPTURE_READ_TIMEOUT_S = 120
+
+
 def _capture(run_cli, emu, out, *extra, protocol="paper-acc", bridge="stream"):
     return run_cli("capture", "--port", emu.path, "--bridge", bridge, "--protocol", protocol, "--out", out,
-                   "--auto", *extra)
+                   "--auto", "--timeout", CAPTURE_READ_TIMEOUT_S, *extra)
 
 
 def test_capture_then_calibrate_recovers_the_emulator_truth(run_cli, tmp_path):
