@@ -494,6 +494,16 @@ def test_blank_separated_and_headerless_xyz_files_are_read(write_text, sep, head
     assert pos.sensor is None
 
 
+@pytest.mark.parametrize("lead", ["", "\n", " \t\n"], ids=["none", "blank", "whitespace"])
+def test_a_quoted_csv_after_blank_lines_is_read(write_text, lead):
+    """Quoted cells go through the csv module; its header is the same first line that holds
+    anything (a blank row before it once became an empty header that every row mismatched)."""
+    y = _sphere()
+    text = lead + '"x","y","z"\n' + "\n".join(",".join(f'"{float(v)!r}"' for v in r) for r in y) + "\n"
+    pos = io.read_positions(write_text("quoted.csv", text))
+    np.testing.assert_array_equal(pos.xyz, y)
+
+
 def test_a_headerless_file_with_other_than_three_numbers_is_refused(write_text):
     y = _sphere()
     text = "\n".join(",".join(repr(float(v)) for v in (i, *r)) for i, r in enumerate(y)) + "\n"

@@ -96,17 +96,6 @@ _OTHER_DELIMITERS = {";": "semicolon", "\t": "tab"}
 _UNREAD_DELIMITERS = {"|": "'|' (pipes)", ":": "colons"}
 
 
-_FIRST_LINE = re.compile(r"^[^\S\n]*\S[^\n]*", re.M)
-
-
-def _first_line(text: str) -> str:
-    """The first line with anything on it: the one `_split_table` takes as the header (or as
-    data), so that the separator is judged on the same line (blank or whitespace-only lines
-    before it are skipped; its line ending is dropped)."""
-    m = _FIRST_LINE.search(text)
-    return "" if m is None else m.group(0).rstrip("\r")
-
-
 def _delimiter(first_line: str) -> str | None:
     """The field separator the first line uses; None: runs of blanks (spaces or tabs mixed)."""
     if "," in first_line:
@@ -155,17 +144,24 @@ def read_table(path) -> Table:
         # otherwise stick to the first column name.
         with open(path, newline="", encoding="utf-8-sig") as f:
             text = f.read()
-        first = _first_line(text)
-        delimiter = _delimiter(first)
-        if '"' not in text or _headerless(path, first, delimiter):
+        # The first line that holds anything is the header (or the first row of data), and
+        # the separator is judged on it: blank or whitespace-only lines before it are skipped.
+        lines = text.splitlines()
+        skip = next((k for k, line in enumerate(lines) if line.strip()), None)
+        if skip is None:
+            raise InputError(f"{path}: the file is empty; expected a header row such as x,y,z")
+        delimiter = _delimiter(lines[skip])
+        headerless = _headerless(path, lines[skip], delimiter)
+        if '"' not in text or headerless:
             # no quoting: split with str methods, not the csv module (issue 14: big logs)
-            return _split_table(path, text, delimiter)
+            return _split_table(path, lines, skip, delimiter, headerless)
         if delimiter is None:
             raise InputError(f"{path}: fields separated by blanks with quoted cells; save it as a CSV with commas")
         with open(path, newline="", encoding="utf-8-sig") as f:
             reader = csv.reader(f, delimiter=delimiter)
-            header = next(reader, None)
-            rows, lines = [], []
+            # the same header line as above (blank rows before it are skipped)
+            header = next((row for row in reader if any(c.strip() for c in row)), None)
+            rows, numbers = [], []
             for row in reader:
                 if not row or all(not c.strip() for c in row):
                     continue
@@ -175,7 +171,7 @@ def read_table(path) -> Table:
                         f"{len(header)}; fix or remove that line"
                     )
                 rows.append([c.strip() for c in row])
-                lines.append(reader.line_num)
+                numbers.append(reader.line_num)
     except UnicodeDecodeError:
         raise InputError(f"{path}: not a text CSV file") from None
     if header is None:
@@ -183,20 +179,15 @@ def read_table(path) -> Table:
     header = [h.strip() for h in header]
     if not rows:
         raise InputError(f"{path}: the file has a header but no data rows")
-    return Table(path, header, rows, np.array(lines))
+    return Table(path, header, rows, np.array(numbers))
 
 
-def _split_table(path, text, delimiter=",") -> Table:
+def _split_table(path, lines, skip, delimiter, headerless) -> Table:
     """`read_table` of a CSV without quotes: the same rows, cells, line numbers and errors,
-    by str.split (≈ 5× faster than the csv module on a 16 000-row log). `delimiter` None:
-    runs of blanks."""
-    lines = text.splitlines()
-    skip = 0
-    while skip < len(lines) and not lines[skip].strip():
-        skip += 1  # blank lines before the header
-    if skip == len(lines):
-        raise InputError(f"{path}: the file is empty; expected a header row such as x,y,z")
-    if _headerless(path, lines[skip], delimiter):
+    by str.split (≈ 5× faster than the csv module on a 16 000-row log). `lines`: the file's
+    lines, `skip`: the index of its first non-blank one (the header, or with `headerless`
+    the first row of x,y,z); `delimiter` None: runs of blanks."""
+    if headerless:
         header, start = ["x", "y", "z"], skip
     else:
         header, start = [h.strip() for h in lines[skip].split(delimiter)], skip + 1
