@@ -49,9 +49,10 @@ def _steps(n, step, carry, out, rolled, order=lambda i: i, axis=0):
 def cholesky(A, rolled: bool = False):
     """Lower-triangular L with L Lᵀ = A, for a symmetric positive *semi*definite A.
 
-    Column by column (outer-product form: n steps of vector operations). A pivot that is not positive (an exactly singular direction,
-    up to rounding) gives a zero column instead of a NaN, so L Lᵀ = A + O(ε|A|) still
-    holds: what a least-squares compression needs for data that fit a quadric exactly."""
+    Column by column (outer-product form: n steps of vector operations). A pivot that is
+    not positive (an exactly singular direction, up to rounding) gives a zero column
+    instead of a NaN, so L Lᵀ = A + O(ε|A|) still holds: what a least-squares compression
+    needs for data that fit a quadric exactly."""
     n = A.shape[0]
     idx = jnp.arange(n)
 

@@ -29,8 +29,9 @@ fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 on a unit where nothing is rejected — 98.7–99.7 % of clean 21-position units on
 benchmarks/robust.py with the noise estimated, all 300 with the noise sd given
 (`run_kept`'s `noise_sd`, what `calibrate(noise_sd=...)` passes) — the robust fit *is* the
-inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem engine, and the registry's tables assert the
-least-squares optimum, which a robust fit by design is not.
+inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem
+engine, and the registry's tables assert the least-squares optimum, which a robust fit by
+design is not.
 """
 
 from __future__ import annotations
@@ -147,9 +148,11 @@ def _return_z(v, y, ref, mask, w, noise_sd):
     """The studentised residuals that decide whether a left-out position returns. The scale
     is the rms of the fit without the left-out positions, on its m − k − 9 degrees of
     freedom (about 9–12 for 21 positions): its t-distributed tail rejects a clean position
-    in 0.3–1.3 % of clean 21-position units (benchmarks/robust.py, seeds 0 and 1). With the noise sd known the scale is the larger of the two, so
-    a clean position's residual has a normal tail (a too small given sd cannot make clean
-    positions outliers; a too large one can only let outliers back)."""
+    in 0.3–1.3 % of clean 21-position units (benchmarks/robust.py, seeds 0 and 1). With the
+    noise sd known the scale is the larger of the two, so a clean position's residual has a
+    normal tail (a too small given sd cannot make clean positions outliers; a too large one
+    can only let outliers back). The outlier flags of `calibrate` divide by the given sd
+    itself: they report, they do not decide the fit."""
     z, s = standardised_residuals(v, y, ref, mask, w, "rms")
     noise = jnp.asarray(noise_sd, dtype=y.dtype)
     return jnp.where(jnp.isfinite(noise) & (noise > 0), z * s / jnp.maximum(s, noise), z)
