@@ -123,7 +123,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
 
     - `robust`: `"huber"` or `"cauchy"`: an IRLS fit around `method`
       (`jaxcal.core.engines.Robust`) that outlier positions do not pull; on clean data it is
-      the plain fit (in 98.7–99.7 % of clean 21-position units when the noise is estimated; with
+      the plain fit (in 99.0–99.7 % of clean 21-position units when the noise is estimated; with
       `noise_sd` given, its outlier test has a normal tail: 300 of 300 on
       benchmarks/robust.py). Outliers are listed in `diagnostics["outliers"]` either way.
     - `rows`: compile the fit for at least this many positions (padded and masked, as above

@@ -20,13 +20,16 @@ plain fit (`trimmed_cost_drop`, the hat-matrix formula) and the `REFIT_SUBSETS` 
 refitted; else a greedy backward elimination. A greedy search lets three 10–50 σ outliers
 mask each other (it removed clean positions first in 5 % of such units,
 benchmarks/robust.py); the exhaustive one does not. Then every removed position whose
-prediction residual at that fit is within `REJECT_K` studentised sds returns, all at once
-(one at a time, an outlier let back in lowers the next one's residual), and once more from
-the refit; the others are rejected for good. No position rejected: the answer is the plain
+prediction residual is within `REJECT_K` studentised sds returns, one at a time: the
+smallest residual first, each judged at the refit with those already back. (The rms scale
+of a fit that left out the largest residuals is biased low — about 0.73 of the noise sd
+with 3 of 21 positions out, 0.88 with one — so each return rescales; returning all at once
+left 1.3 % of clean units differing from the plain fit on seed 0 of benchmarks/robust.py,
+one at a time 1.0 %.) The others are rejected for good. No position rejected: the answer is the plain
 fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 
 `k` is in units of the studentised noise sd; the loss acts only on the positions kept, so
-on a unit where nothing is rejected — 98.7–99.7 % of clean 21-position units on
+on a unit where nothing is rejected — 99.0–99.7 % of clean 21-position units on
 benchmarks/robust.py with the noise estimated, all 300 with the noise sd given
 (`run_kept`'s `noise_sd`, what `calibrate(noise_sd=...)` passes) — the robust fit *is* the
 inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem
@@ -54,11 +57,14 @@ def _sd_factor(vector, y):
     from ..diagnostics import residual_sd_factor
 
     return residual_sd_factor(vector, y)
+
+
 #: A position left out by the search returns when its prediction residual at the fit
 #: without it is within this many studentised sds (the rms scale of that fit, on its own
-#: degrees of freedom). Chosen on benchmarks/robust.py (300 units, seed 0): 4.5 keeps 98–99 %
-#: of clean units exactly the plain fit and finds the 10–50 σ outliers; 5 lets more
-#: high-leverage outliers back (93.7 % of displaced units within 3 CRB sd against 95.3 %).
+#: degrees of freedom). Chosen on benchmarks/robust.py (300 units, seeds 0 and 1): 4.5
+#: keeps 99.0–99.7 % of clean units exactly the plain fit and 95.3–96.3 % of displaced
+#: units within 3 CRB sd; 5 lets more high-leverage outliers back (94.0 % within, clean
+#: units differing 0.7 / 0.3 %), 5.5 more still (89.7–91.3 %, 0.3 / 0.0 %).
 REJECT_K = 4.5
 #: The search ranks every subset of `max_outliers` positions up to this many subsets (21
 #: positions: 1 330; 36: 7 140), else it eliminates greedily (one refit per row and step) ...
@@ -148,7 +154,7 @@ def _return_z(v, y, ref, mask, w, noise_sd):
     """The studentised residuals that decide whether a left-out position returns. The scale
     is the rms of the fit without the left-out positions, on its m − k − 9 degrees of
     freedom (about 9–12 for 21 positions): its t-distributed tail rejects a clean position
-    in 0.3–1.3 % of clean 21-position units (benchmarks/robust.py, seeds 0 and 1). With the
+    in 0.3–1.0 % of clean 21-position units (benchmarks/robust.py, seeds 0 and 1). With the
     noise sd known the scale is the larger of the two, so a clean position's residual has a
     normal tail (a too small given sd cannot make clean positions outliers; a too large one
     can only let outliers back). The outlier flags of `calibrate` divide by the given sd
@@ -249,14 +255,16 @@ class Robust(AbstractEngine):
         else:
             for _ in range(k):
                 w, v = best(w[None, :] * (1.0 - jnp.eye(m, dtype=y.dtype)), v)
-        # 2. Removed positions return when their prediction residual at the fit without them
-        # is within REJECT_K: all at once, then once more from the refit. The others are
+        # 2. Removed positions return one at a time, the smallest prediction residual first,
+        # while it is within REJECT_K at the refit with those already back. The others are
         # outliers for good (weight 0: re-weighting alone would let them pull the fit back).
-        for _ in range(2):
+        for _ in range(k):
             z = _return_z(v, y, ref, mask, w, noise_sd)
-            back = mask & (w == 0) & (jnp.abs(z) <= jnp.maximum(self.k, REJECT_K))
-            w = jnp.where(back, 1.0, w)
-            v = jnp.where(jnp.any(back), fit_w(w, v).vector, v)
+            az = jnp.where(mask & (w == 0), jnp.abs(z), jnp.inf)
+            i = jnp.argmin(az)
+            back = az[i] <= jnp.maximum(self.k, REJECT_K)
+            w = w.at[i].set(jnp.where(back, 1.0, w[i]))
+            v = jnp.where(back, fit_w(w, v).vector, v)
         rejected = mask & (w == 0)
         # 3. IRLS with the loss on the positions kept: weights from the residuals
         # standardised by their scale, re-fits until the weights no longer change.
