@@ -407,9 +407,9 @@ def test_simulator_body_rotation_changes_readings_only_when_asked():
     assert abs(angle - 1.5) < 1e-12
 
 
-# --- statistical -------------------------------------------------------------------------------
+# --- slow: statistical -------------------------------------------------------------------------
 
-@pytest.mark.statistical
+@pytest.mark.slow
 def test_predicted_heading_sd_matches_the_spread_over_sessions(session, grid_truth):
     """The CRB propagated to the heading is within 20 % of the heading error's spread over
     repeated sessions of one unit (same attitudes, new noise)."""
@@ -429,7 +429,7 @@ def test_predicted_heading_sd_matches_the_spread_over_sessions(session, grid_tru
     assert abs(empirical / predicted - 1) < 0.20, (empirical, predicted)
 
 
-@pytest.mark.statistical
+@pytest.mark.slow
 def test_nonlinear_terms_are_zero_within_4_sd_when_absent(session):
     f = fit_compass(session.acc, session.mag, gravity=1000.0, field=session.field.magnitude, run=session.run,
                     noise_sd=NOISE, nonlinear=True)
@@ -438,7 +438,7 @@ def test_nonlinear_terms_are_zero_within_4_sd_when_absent(session):
     assert max(abs(v) for v in z.values()) < 4
 
 
-@pytest.mark.statistical  # long rather than statistical: two more layouts to compile
+@pytest.mark.slow  # two more layouts to compile
 def test_dip_fixed_and_given_an_igrf_prior(session, write_columns, run_cli, tmp_path):
     kw = dict(gravity=1000.0, field=session.field.magnitude, run=session.run, noise_sd=NOISE)
     f = fit_compass(session.acc, session.mag, dip=66.0, **kw)
@@ -458,7 +458,7 @@ def test_dip_fixed_and_given_an_igrf_prior(session, write_columns, run_cli, tmp_
     assert load_compass(tmp_path / "c.json")["diagnostics"]["dip_mode"] == "prior"
 
 
-@pytest.mark.statistical  # long rather than statistical: compiles the vmapped fit
+@pytest.mark.slow  # compiles the vmapped fit
 def test_batch_equals_the_single_unit_fits():
     """Run in a fresh process: XLA's compiler crashed (SIGSEGV) compiling the vmapped fit late
     in a full-suite process, after hundreds of other programs; alone it compiles and passes."""
@@ -469,14 +469,14 @@ def test_batch_equals_the_single_unit_fits():
     from conftest import HANG_GUARD_S
 
     env = {**os.environ, "JAXCAL_ISOLATED_TEST": "1"}
-    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "statistical",
+    proc = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-m", "slow",
                            f"{__file__}::test_batch_equals_the_single_unit_fits_isolated"], env=env,
                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), capture_output=True,
                           text=True, timeout=HANG_GUARD_S)
     assert proc.returncode == 0 and "1 passed" in proc.stdout, proc.stdout[-3000:] + proc.stderr[-3000:]
 
 
-@pytest.mark.statistical
+@pytest.mark.slow
 @pytest.mark.skipif(not os.environ.get("JAXCAL_ISOLATED_TEST"), reason="run in its own process by the test above")
 def test_batch_equals_the_single_unit_fits_isolated(session, fit):
     from jaxcal.apps.compass_batch import BATCH_COLUMNS, fit_compass_batch

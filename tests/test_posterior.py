@@ -1,7 +1,7 @@
 """Parameter uncertainty (issue 4): the log-posterior, Laplace, emcee, heading propagation and
 the `jaxcal posterior` / `jaxcal heading --*-posterior` command lines.
 
-The statistical test (`-m statistical`) checks the coverage of the 95 % intervals over
+The statistical test (marked slow: `-m slow`) checks the coverage of the 95 % intervals over
 simulated units whose truth is known; the rest are quick."""
 
 from __future__ import annotations
@@ -453,7 +453,7 @@ def _covered(lo, hi, truth):
     return (np.asarray(lo) <= truth) & (truth <= np.asarray(hi))
 
 
-@pytest.mark.statistical
+@pytest.mark.slow
 def test_coverage_of_95_percent_intervals():
     """Simulated ADIS16405 units drawn from the data-sheet tolerances (paper protocol: 21 mag /
     36 acc positions, each the mean of 100 samples): the 95 % intervals contain the true

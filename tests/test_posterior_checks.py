@@ -1,7 +1,7 @@
 """Uncertainty that stays honest where the fit is hard (issue 18): the Laplace approximation and
 the sampler only at a converged mode of the posterior's density, refusals that name the
 cause, and the goodness-of-fit flags (chi2, outliers, the noise against the data sheet, the
-approximation's own check). The statistical test (`-m statistical`) measures the refusals
+approximation's own check). The statistical test (marked slow: `-m slow`) measures the refusals
 and flags over 200 simulated units per hard case; the rest are quick.
 
 The data shapes are those of `test_posterior.py` (21 positions; 36 and 200 units in the
@@ -238,7 +238,7 @@ def test_cli_flags_on_stderr(run_cli, mag, displaced, write_columns, tmp_path):
     assert code == 0 and "flag: misfit" in err
 
 
-@pytest.mark.statistical
+@pytest.mark.slow
 def test_hard_cases_are_refused_or_flagged():
     """Issue 18's hard cases, 200 units each (the shapes of the coverage test above, so no new
     compilation): 36 accelerometer positions on a 40° cap, or with pitch and roll within
