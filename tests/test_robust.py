@@ -82,6 +82,62 @@ def test_a_given_noise_sd_keeps_a_clean_extreme_position_that_the_estimated_scal
     assert model.to_dict(given.params) == model.to_dict(plain.params)
 
 
+def _samples_file(write_columns, y, seed=0, n=100, name="samples.csv"):
+    """Every position as `n` sample rows with one `position` id, scattered by √n × POS_SD
+    about exactly its mean (so that the means are those of `y`)."""
+    rng = np.random.default_rng(seed)
+    e = rng.normal(scale=POS_SD * np.sqrt(n), size=(len(y), n, 3))
+    rows = (y[:, None, :] + e - e.mean(axis=1, keepdims=True)).reshape(-1, 3)
+    return write_columns(name, {"position": np.repeat(np.arange(len(y)), n),
+                                "mag_x": rows[:, 0], "mag_y": rows[:, 1], "mag_z": rows[:, 2]})
+
+
+def test_the_reader_measures_the_noise_within_positions(write_columns):
+    from jaxcal.files.io import read_positions
+
+    y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=385).mag
+    pos = read_positions(_samples_file(write_columns, y))
+    assert np.allclose(pos.xyz, y, rtol=0, atol=1e-9) and pos.mean_sd == pytest.approx(POS_SD, rel=0.1)
+    # segment's columns: the sample sd (largest axis) over √samples, the median over positions
+    sd = np.full(len(y), 0.9)
+    sd[:3] = 50.0  # a bumped position or two do not move the median
+    seg = write_columns("seg.csv", {"position": np.arange(len(y)), "mag_x": y[:, 0], "mag_y": y[:, 1],
+                                    "mag_z": y[:, 2], "samples": np.full(len(y), 81), "mag_sd": sd})
+    assert read_positions(seg).mean_sd == pytest.approx(0.1, rel=1e-12)
+    # one row per position and no sd columns: the file does not tell
+    means = write_columns("means.csv", {"mag_x": y[:, 0], "mag_y": y[:, 1], "mag_z": y[:, 2]})
+    assert np.isnan(read_positions(means).mean_sd)
+
+
+def test_the_noise_within_positions_floors_the_robust_test_as_a_given_sd(write_columns, run_cli, tmp_path):
+    # Seed 385's clean position 12 (the test above): from the position means alone the robust
+    # fit rejects it; from a file of the samples themselves it is the plain fit, bit for bit.
+    y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=385).mag
+    files = {"means": write_columns("means.csv", {"mag_x": y[:, 0], "mag_y": y[:, 1], "mag_z": y[:, 2]}),
+             "samples": _samples_file(write_columns, y)}  # the same means, to rounding
+    out = {}
+    for name, path in files.items():
+        for robust in ((), ("--robust", "cauchy")):
+            j = tmp_path / f"{name}{len(robust)}.json"
+            code, _, err = run_cli("calibrate", path, "--reference", str(FIELD), "--json", j, *robust)
+            assert code == 0, err
+            out[name, bool(robust)] = json.loads(j.read_text())
+    assert out["means", True]["params"] != out["means", False]["params"]
+    assert out["samples", True]["params"] == out["samples", False]["params"]
+    assert out["samples", True]["diagnostics"]["position_sd"] == pytest.approx(POS_SD, rel=0.1)
+    assert "position_sd" not in out["means", True]["diagnostics"]
+    # the noise estimate and the CRB stay those of the residuals: the floor is the test's only
+    assert out["samples", True]["noise_sd_source"] == "residuals"
+    assert out["samples", True]["crb_sd"] == out["samples", False]["crb_sd"]
+
+
+def test_a_bad_position_sd_is_refused():
+    y = simulator.simulate(sensor="mag").mag
+    for bad in (0.0, -1.0, float("nan"), "x"):
+        with pytest.raises(ValueError, match="position_sd must be a positive number"):
+            jaxcal.calibrate(y, FIELD, robust="cauchy", position_sd=bad)
+
+
 def test_a_given_noise_sd_still_rejects_the_displaced_positions():
     sim, y = _displaced()
     rob = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy", noise_sd=POS_SD)

@@ -64,7 +64,7 @@ def add_arguments(p):
     from .calibrate import add_robust_argument, add_units_arguments
 
     add_units_arguments(p)
-    add_robust_argument(p)
+    add_robust_argument(p, within=False)
     p.add_argument("--dask", metavar="ADDRESS", help="run the chunks on a Dask cluster (scheduler address)")
     p.add_argument("--chunk-size", type=int, default=None, metavar="N", help="units per jitted call")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,

@@ -71,11 +71,16 @@ def output_units(args, column_units, reference, sensor):
     return column_units or named, None
 
 
-def add_robust_argument(p):
+def add_robust_argument(p, within: bool = True):
+    """--robust; `within`: the command floors the outlier test by the noise within the
+    positions when the file gives it (`calibrate`; the batch does not)."""
+    where = (", or a file that gives the noise within its positions (the samples and <sensor>_sd columns of "
+             "jaxcal segment, or several rows per position)") if within else ""
     p.add_argument("--robust", choices=("huber", "cauchy"), default=None,
-                   help="a robust fit (IRLS around --method) that outlier positions do not pull; with --noise-sd its "
-                        "outlier test has a normal tail (without, it judges by the fit's own scale on "
-                        "few degrees of freedom and rejects a clean position in about 1 %% of 21-position units)")
+                   help="a robust fit (IRLS around --method) that outlier positions do not pull; with --noise-sd"
+                        + where + ", its outlier test has a normal tail "
+                        "(without, it judges by the fit's own scale on few degrees of freedom and rejects a clean "
+                        "position in about 1 %% of 21-position units)")
 
 
 def engine_from_args(args):
@@ -201,7 +206,8 @@ def run(args):
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = calibrate(pos.xyz, ref, method=engine, noise_sd=args.noise_sd, input_units=args.input_units,
-                        prior=args.prior, sensor=pos.sensor, robust=args.robust)
+                        prior=args.prior, sensor=pos.sensor, robust=args.robust,
+                        position_sd=pos.mean_sd if math.isfinite(pos.mean_sd) else None)
     for w in caught:
         print(f"jaxcal calibrate: warning: {w.message}", file=sys.stderr)
     note, bent = paired_check(args, pos, res)

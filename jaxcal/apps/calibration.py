@@ -98,7 +98,7 @@ def _intervals_from_dict(intervals, lo, hi):
 def calibrate(positions, reference, *, method="lm", init: model.Params | None = None,
               intervals: dict | None = None, noise_sd: float | None = None, warn: bool = True,
               input_units: str | None = None, prior=None, sensor: str | None = None,
-              robust: str | None = None, rows: int | None = None) -> Calibration:
+              robust: str | None = None, position_sd: float | None = None, rows: int | None = None) -> Calibration:
     """Fit the nine-parameter SEM to static positions.
 
     **Arguments:**
@@ -126,6 +126,11 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
       the plain fit (in 99.0–99.7 % of clean 21-position units when the noise is estimated; with
       `noise_sd` given, its outlier test has a normal tail: 300 of 300 on
       benchmarks/robust.py). Outliers are listed in `diagnostics["outliers"]` either way.
+    - `position_sd`: per-axis sd of one position's mean as measured from the samples within
+      it (`jaxcal.files.io.Positions.mean_sd`, which the CLI passes): when `noise_sd` is not
+      given, the floor under the robust fit's outlier test as a given `noise_sd` is, so that
+      a clean position is judged with a normal tail; it does not enter the noise estimate or
+      the CRB (white noise within a position understates the scatter of position means).
     - `rows`: compile the fit for at least this many positions (padded and masked, as above
       `EXACT_ROWS`), so that calls with different counts share one program (the
       segmentation's multiplier search calibrates a different count per multiplier).
@@ -147,6 +152,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
     y = checks.check_inputs(positions, reference, input_units=input_units)
     reference = float(reference)
     noise_sd = checks.check_noise_sd(noise_sd)
+    position_sd = checks.check_noise_sd(position_sd, "position_sd")
     init_v = None if init is None else np.asarray(model.to_vector(init), dtype=float)
     k = 1.0
     if input_units is not None:
@@ -159,6 +165,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
         k = reference / float(checks.sphere_fits(y)[1])
         y = y * k
         noise_sd = None if noise_sd is None else noise_sd * k
+        position_sd = None if position_sd is None else position_sd * k
         if init_v is not None:
             init_v = init_v * _count_scale(k) ** -1
     lo = hi = None
@@ -172,7 +179,7 @@ def calibrate(positions, reference, *, method="lm", init: model.Params | None = 
             lo, hi = (jnp.asarray(_intervals_scaled(x, k)) for x in (lo, hi))
     prior = _resolve_prior(prior, sensor, reference)
     cal = fit_checked(y, reference, engine, noise_sd=noise_sd, init=init_v, intervals=(lo, hi), warn=warn,
-                      prior=prior, rows=rows, prior_possible=input_units is None)
+                      prior=prior, rows=rows, prior_possible=input_units is None, position_sd=position_sd)
     return cal if input_units is None else _to_input_units(cal, k, input_units)
 
 
@@ -213,16 +220,18 @@ def _resolve_prior(prior, sensor, reference):
 
 def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, intervals=(None, None),
                 warn: bool = True, prior=None, refuse: bool = True, rows: int | None = None,
-                prior_possible: bool = True) -> Calibration:
+                prior_possible: bool = True, position_sd: float | None = None) -> Calibration:
     """`calibrate` on input already checked by the caller (`checks.check_inputs`, a float
     reference, `checks.check_noise_sd`): the posterior calls this, so that one call checks once.
     Refuses (`InputError`) data that do not determine the parameters (`checks.check_identifiable`)
     unless `prior` = (name, `Prior`) is given: then the MAP estimate (`prior_fit`); the refusal
     suggests the prior unless not `prior_possible` (readings in counts: the data sheet's
-    tolerances are in mg / mG)."""
+    tolerances are in mg / mG). `position_sd` (checked): the robust outlier test's floor
+    when `noise_sd` is not given (`calibrate`)."""
     lo, hi = intervals
-    out, sm, rel_before, rel_after, z = _fit(y, reference, jnp.nan if noise_sd is None else float(noise_sd), init,
-                                             lo, hi, engine, rows)
+    nan = lambda x: jnp.nan if x is None else float(x)
+    out, sm, rel_before, rel_after, z = _fit(y, reference, nan(noise_sd), init, lo, hi, engine, rows,
+                                             nan(position_sd))
     v = np.asarray(out.vector)
     centre, radius = checks.sphere_fits(y)
     ident = checks.identifiability_report(rel_before, rel_after)
@@ -249,6 +258,8 @@ def fit_checked(y, reference: float, engine, *, noise_sd=None, init=None, interv
     diagnostics = report(engine.label, reason, converged, v, sm["coverage_before"], sm["coverage_after"],
                          sm["condition_number"], sm["planarity"], n_positions=len(y), noise_given=noise_sd is not None,
                          **extra)
+    if position_sd is not None and isinstance(engine, _robust.Robust):
+        diagnostics["position_sd"] = position_sd
     notes = diagnostics["warnings"]
     if warn:
         for n in notes:
@@ -370,14 +381,15 @@ def _core(engine, has_init, has_intervals):
     tuple of arrays (what `_aot` can export). `mask` marks the real rows (the others pad
     to a bucket, `bucket_rows`)."""
 
-    def core(y, mask, reference, noise_sd, *extra):
+    def core(y, mask, reference, noise_sd, position_sd, *extra):
         TRACES[0] += 1
         it = iter(extra)
         i = next(it) if has_init else None
         lo, hi = (next(it), next(it)) if has_intervals else (None, None)
         problem = pb.compress(y, reference, mask)  # shared by the solve and the summary
         out, sm = _robust.solve_and_summarise(engine, y, reference, mask, noise_sd, problem, i,
-                                              None if lo is None else (lo, hi))
+                                              None if lo is None else (lo, hi),
+                                              jnp.where(jnp.isnan(noise_sd), position_sd, noise_sd))
         # Identifiability (issue 14) at the start and at the fit: CRB sd / plausible range.
         radius = pb.sphere_fit(y, mask)[1]
         v0 = pb.initial_vector(y, reference, mask, problem)
@@ -393,7 +405,7 @@ def _core(engine, has_init, has_intervals):
     return jax.jit(core)
 
 
-def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None):
+def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None, position_sd=jnp.nan):
     """Run `_core` on the rows padded to their bucket (`bucket_rows`), through the CLI's
     export cache (`_aot`) when that is active. Returns (Solved, summary dict of numpy
     arrays, identifiability at the start, at the fit, standardised residuals), per real row."""
@@ -406,7 +418,7 @@ def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None):
     mask[:m] = True
     yp = np.concatenate([y, np.repeat(y[:1], mb - m, axis=0)])  # finite stand-ins, masked out
     args = (jnp.asarray(yp), jnp.asarray(mask), jnp.asarray(reference, dtype=float),
-            jnp.asarray(noise_sd, dtype=float)) + extra
+            jnp.asarray(noise_sd, dtype=float), jnp.asarray(position_sd, dtype=float)) + extra
     leaves = [np.asarray(x) for x in _aot.call("calibrate", _core(*static), args, static=static)]
     n = len(Solved._fields)
     sm = dict(zip(dg.SUMMARY_KEYS, leaves[n:-3]))

@@ -99,8 +99,9 @@ def check_reference(reference) -> float:
     return reference
 
 
-def check_noise_sd(noise_sd) -> float | None:
-    """A given noise sd as a float (None stays None: estimated from the residuals)."""
+def check_noise_sd(noise_sd, name: str = "noise_sd") -> float | None:
+    """A given noise sd (`name`: the argument's) as a float (None stays None: estimated
+    from the residuals)."""
     if noise_sd is None:
         return None
     try:
@@ -108,7 +109,7 @@ def check_noise_sd(noise_sd) -> float | None:
     except (TypeError, ValueError):
         v = math.nan
     if not (v > 0 and math.isfinite(v)):
-        raise ValueError(f"noise_sd must be a positive number (the per-axis sd of one position), got {noise_sd!r}")
+        raise ValueError(f"{name} must be a positive number (the per-axis sd of one position), got {noise_sd!r}")
     return v
 
 

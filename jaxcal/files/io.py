@@ -272,6 +272,9 @@ class Positions:
     samples_per_position: np.ndarray
     dropped: int
     path: str
+    #: Per-axis sd of one position's mean as measured within the positions (`position_mean_sd`);
+    #: NaN when the file does not tell.
+    mean_sd: float = math.nan
 
 
 #: The columns that mark a raw recording of `jaxcal record` (every row a sample).
@@ -316,7 +319,30 @@ def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = Fals
             + (f" ({dropped} invalid row(s) dropped)" if dropped else "")
             + f"; the nine-parameter model needs at least {min_positions} (the paper uses 21 to 36)"
         )
-    return Positions(xyz, sensor, units, ids, counts, dropped, table.path)
+    return Positions(xyz, sensor, units, ids, counts, dropped, table.path,
+                     position_mean_sd(table, cols, ok, values, keys, counts))
+
+
+def position_mean_sd(table: Table, cols, ok, values, keys, counts) -> float:
+    """The per-axis sd of one position's mean, measured within the positions: from the
+    `<sensor>_sd` (or `sd`) and `samples` columns that `jaxcal segment` writes (the sample
+    sd, largest axis, over √samples; the median over positions), else from several rows per
+    `position` (their pooled scatter about the position means, largest axis, over √(median
+    rows per position)). NaN when the file gives neither. White noise only: the scatter of
+    position means about the model (hysteresis, temperature, a bump) can only be larger."""
+    sd_col = cols[0][:-1] + "sd"  # acc_x -> acc_sd, x -> sd
+    if table.has(sd_col, "samples"):
+        sd, n = table.numeric([sd_col, "samples"], empty_as_nan=True)[ok].T
+        good = np.isfinite(sd) & (sd > 0) & np.isfinite(n) & (n >= 2)
+        return float(np.median(sd[good] / np.sqrt(n[good]))) if good.any() else math.nan
+    if keys is None or not np.any(counts >= 2):
+        return math.nan
+    _, inv = np.unique(keys[ok], return_inverse=True)
+    sums = np.zeros((inv.max() + 1, values.shape[1]))
+    np.add.at(sums, inv, values)
+    dev = values - (sums / np.bincount(inv)[:, None])[inv]
+    dof = len(values) - (inv.max() + 1)
+    return float(np.sqrt((dev**2).sum(axis=0) / dof).max() / math.sqrt(np.median(counts)))
 
 
 def read_pairs(path, *, drop_invalid: bool = False):

@@ -31,8 +31,8 @@ fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 `k` is in units of the studentised noise sd; the loss acts only on the positions kept, so
 on a unit where nothing is rejected — 99.0–99.7 % of clean 21-position units on
 benchmarks/robust.py with the noise estimated, all 300 with the noise sd given
-(`run_kept`'s `noise_sd`, what `calibrate(noise_sd=...)` passes) — the robust fit *is* the
-inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem
+(`run_kept`'s `noise_sd`, what `calibrate(noise_sd=...)` or `position_sd=...` passes) —
+the robust fit *is* the inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem
 engine, and the registry's tables assert the least-squares optimum, which a robust fit by
 design is not.
 """
@@ -297,18 +297,19 @@ class Robust(AbstractEngine):
 KEPT_SUMMARY_KEYS = ("noise_sd_estimate", "noise_sd", "crb_sd", "condition_number")
 
 
-def solve_and_summarise(engine, y, reference, mask, noise_sd, problem, init=None, intervals=None):
+def solve_and_summarise(engine, y, reference, mask, noise_sd, problem, init=None, intervals=None, test_sd=None):
     """`solve(engine, ...)` and `diagnostics.summary` of its fit, for `calibrate` and the
     batch alike. For a `Robust` engine the noise estimate, the CRB and the conditioning are
     those of the positions it kept (its rejected outliers would inflate the noise); σ, RMSE
-    and the residuals stay those of every position."""
+    and the residuals stay those of every position. `test_sd`: the noise sd its outlier
+    test is floored by (`run_kept`'s `noise_sd`; default `noise_sd`)."""
     from ..diagnostics import summary
     from ._base import solve
 
     if not isinstance(engine, Robust):
         out = solve(engine, y, reference, mask=mask, init=init, problem=problem, intervals=intervals)
         return out, summary(out.vector, y, reference, mask, noise_sd, problem)
-    out, kept = engine.run_kept(y, problem, init, intervals, noise_sd)
+    out, kept = engine.run_kept(y, problem, init, intervals, noise_sd if test_sd is None else test_sd)
     sm = summary(out.vector, y, reference, mask, noise_sd, problem)
     on_kept = summary(out.vector, y, reference, kept, noise_sd, pb.compress(y, reference, kept))
     return out, {**sm, **{k: on_kept[k] for k in KEPT_SUMMARY_KEYS}}
