@@ -22,7 +22,9 @@ Printed:
   the fraction of positions flagged (goal ≤ 1 %).
 
 Both for the noise sd unknown (the robust fit's own scale, on its 9–12 degrees of freedom)
-and given (`calibrate(noise_sd=...)`, `--noise-sd`: the true sd of a position mean here).
+and given (`calibrate(noise_sd=...)`, `--noise-sd`, or `calibrate(position_sd=...)`, which
+`jaxcal calibrate --robust` reads from the noise within a file's positions: the true sd of a
+position mean here).
 """
 
 from __future__ import annotations
