@@ -1,6 +1,7 @@
 """Simulated problems, and the parameter scale to compare them on, shared by the test modules."""
 
 import numpy as np
+import pytest
 
 from jaxcal.core.engines import ENGINES, ThinShell
 from jaxcal.sim import simulator
@@ -9,6 +10,14 @@ from jaxcal.sim import simulator
 def engine_for(method, mode="default"):
     """The registry's engine of `method`, Thin-Shell in `mode`."""
     return ThinShell(mode=mode) if method == "thinshell" else ENGINES[method]
+
+
+def engines_quick_first(names, quick=("lm",)):
+    """Parameters for a test run over engines: the `quick` ones (the default engine) in the
+    quick suite, every other one marked slow (`-m slow`, which CI runs too). Each engine
+    compiles its own programs: run over all of them, the engine tables are most of the
+    suite's time."""
+    return [pytest.param(n, marks=() if n in quick else pytest.mark.slow) for n in names]
 
 
 def poorly_conditioned(seed):

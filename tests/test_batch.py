@@ -29,7 +29,7 @@ from jaxcal.files.io import load_calibration, read_positions, write_csv
 
 from jaxcal.core.engines import ENGINES
 
-from _problems import engine_for, normalised, poorly_conditioned
+from _problems import engine_for, engines_quick_first, normalised, poorly_conditioned
 
 HEADER = ("unit,method,converged,reason,sigma_before,sigma_after,rmse_before,rmse_after,alpha_yx_deg,"
           "alpha_zx_deg,alpha_zy_deg,sf_x,sf_y,sf_z,b_x,b_y,b_z,n_positions,flags").split(",")
@@ -80,7 +80,7 @@ def padded_units():
     return ys, y, mask
 
 
-@pytest.mark.parametrize("method", ["lm", "gn", "dogleg", "bfgs", "ellipsoid", "thinshell", "faithful"])
+@pytest.mark.parametrize("method", engines_quick_first(["lm", "gn", "dogleg", "bfgs", "ellipsoid", "thinshell", "faithful"]))
 def test_batch_equals_calibrate_and_masked_rows_are_ignored(padded_units, method):
     """Each padded unit of the batch against `calibrate` on its 21 positions alone: the batch
     computes what `calibrate` computes, and the masked (NaN) rows change nothing."""
@@ -110,7 +110,7 @@ def test_batch_equals_calibrate_and_masked_rows_are_ignored(padded_units, method
         np.testing.assert_allclose(a["crb_sd"]["b_x"], b["crb_sd"]["b_x"], rtol=1e-6)
 
 
-@pytest.mark.parametrize("method", ["lm", "thinshell"])
+@pytest.mark.parametrize("method", engines_quick_first(["lm", "thinshell"]))
 def test_batch_equals_calibrate_on_poorly_conditioned_units(method):
     """Where Σ r² is flat (±40° caps, condition number ≈ 400), a last step whose gain is
     rounding noise was taken in one program and refused in the other (LM: 8e-9 apart on
@@ -391,6 +391,7 @@ SHARDING_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_sharding_over_two_devices_gives_the_one_device_result(tmp_path):
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2", "JAXCAL_CACHE_DIR": "off"}
     proc = subprocess.run([sys.executable, "-c", SHARDING_SCRIPT], capture_output=True, text=True, env=env,

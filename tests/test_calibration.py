@@ -22,7 +22,7 @@ from jaxcal.errors import InputError
 from jaxcal.files.io import load_calibration
 from jaxcal.core.engines import ENGINES, Optimistix, ThinShell
 
-from _problems import engine_for, normalised, poorly_conditioned
+from _problems import engine_for, engines_quick_first, normalised, poorly_conditioned
 
 
 PROBLEMS = {
@@ -64,7 +64,7 @@ OPTIMUM_ENGINES = {
 }
 
 
-@pytest.mark.parametrize("method", list(OPTIMUM_ENGINES))
+@pytest.mark.parametrize("method", engines_quick_first(OPTIMUM_ENGINES))
 def test_reaches_least_squares_optimum_and_truth(problem, method):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # coverage warnings on 21 positions
@@ -80,6 +80,7 @@ def test_reaches_least_squares_optimum_and_truth(problem, method):
     assert np.all(np.abs(z) < 4), dict(zip(model.PARAM_KEYS, np.round(z, 2)))
 
 
+@pytest.mark.slow
 def test_default_thinshell_converges_on_poorly_conditioned_caps():
     """±40° caps of accelerometer positions (Jacobian condition number ≈ 400): the default
     rounds (30 of 8 sweeps, widths × 0.8) reach the least-squares optimum on each of seeds
@@ -263,7 +264,7 @@ def test_paper_protocol_meets_the_coverage_rule():
 
 # --- unconverged ----------------------------------------------------------------------
 
-@pytest.mark.parametrize("method", ["lm", "gn", "dogleg", "bfgs"])
+@pytest.mark.parametrize("method", engines_quick_first(["lm", "gn", "dogleg", "bfgs"]))
 def test_step_limit_is_reported_as_unconverged(method):
     far = model.Params(0.0, 0.0, 0.0, np.ones(3) * 1.3, np.array([80.0, -60.0, 40.0]))
     with pytest.warns(RuntimeWarning, match="step limit"):
@@ -337,6 +338,7 @@ def test_cli_unconverged_exits_1(write_columns, run_cli, tmp_path):
     assert json.loads(out.read_text())["converged"] is False
 
 
+@pytest.mark.slow
 def test_compare_table_smoke(run_cli):
     code, stdout, _ = run_cli("compare", "--units", "3", "--problems", "table1-acc", "--methods", "lm", "ellipsoid")
     assert code == 0
@@ -346,7 +348,7 @@ def test_compare_table_smoke(run_cli):
     assert float(lm[4]) == pytest.approx(1.0)  # sigma / best: LM is the least-squares optimum
 
 
-@pytest.mark.parametrize("method", ["lm", "dogleg", "bfgs"])
+@pytest.mark.parametrize("method", engines_quick_first(["lm", "dogleg", "bfgs"]))
 def test_step_limit_at_the_optimum_passes_the_gradient_test(method):
     """A solve stopped by the step limit *at* the optimum is converged (MINPACK's gradient
     test), as happens when rounding makes the trust region reject every step there; one

@@ -193,6 +193,7 @@ def test_run_labels_of_a_column():
     np.testing.assert_array_equal(compass_setup.run_labels([3.0, 3.0, -1.0, 7.0]), [0, 0, -1, 1])
 
 
+@pytest.mark.slow
 def test_known_azimuths_give_body_alignment_and_heading_offset():
     sim = simulate("azimuth-sweep")
     f = fit_compass(sim.acc, sim.mag, gravity=1000.0, field=sim.field.magnitude, azimuth_deg=sim.azimuth_deg,

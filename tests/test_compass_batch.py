@@ -84,6 +84,7 @@ def batch_run(sims, field, tmp_path_factory):
     return code, d
 
 
+@pytest.mark.slow
 def test_cli_rows_flags_and_exit_code(batch_run):
     code, d = batch_run
     assert code == 1  # some unit flagged

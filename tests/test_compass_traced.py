@@ -23,6 +23,9 @@ from jaxcal.core import compass_fit
 from jaxcal.core import compass_problem as cp
 from jaxcal.sim import simulator
 
+#: Every test here compiles the traced compass fit or its derivatives: the slow run only.
+pytestmark = pytest.mark.slow
+
 NOISE = {"acc": 0.9, "mag": 0.125}
 
 

@@ -19,6 +19,8 @@ from jaxcal.core.engines import (BFGS, ENGINES, LM, AbstractEngine, Dogleg, Elli
                                  ThinShell, get, solve)
 from jaxcal.sim import simulator
 
+from _problems import engines_quick_first
+
 USER_SOLVERS = {
     "indirect-lm": Optimistix(optx.IndirectLevenbergMarquardt(rtol=1e-8, atol=1e-10)),
     "bfgs": Optimistix(optx.BFGS(rtol=1e-8, atol=1e-10)),
@@ -78,7 +80,7 @@ def test_solve_refuses_what_is_not_an_engine():
         solve(3, jnp.ones((9, 3)), 1.0)
 
 
-@pytest.mark.parametrize("name", list(USER_SOLVERS))
+@pytest.mark.parametrize("name", engines_quick_first(USER_SOLVERS, quick=()))
 def test_an_optimistix_solver_reaches_scipys_sigma_through_calibrate_and_the_batch(units, name):
     y, ref, sig = units
     engine = USER_SOLVERS[name]

@@ -30,7 +30,13 @@ def _scripts():
     return sorted(set(found) | set(EXPECTED))
 
 
-@pytest.mark.parametrize("name", _scripts())
+#: The examples that compile the most (a corner plot's chains, every method, derivatives, the
+#: emulated serial line): in the slow run only.
+SLOW_EXAMPLES = ("compare_strategies.py", "posterior_corner.py", "differentiable.py", "record_from_serial.py")
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow if n in SLOW_EXAMPLES else ())
+                                  for n in _scripts()])
 def test_example_runs(name, tmp_path):
     script = EXAMPLES / name
     assert script.exists(), f"examples/{name} is missing (it shows {EXPECTED[name]})"
@@ -52,6 +58,7 @@ def _design_lowers_the_heading_sd(out):
 CHECKS = {"differentiable.py": _design_lowers_the_heading_sd}
 
 
+@pytest.mark.slow
 def test_calibrate_file_writes_a_loadable_calibration(tmp_path):
     import jaxcal
 
@@ -62,6 +69,7 @@ def test_calibrate_file_writes_a_loadable_calibration(tmp_path):
     assert rec["sensor"] == "mag" and rec["units"] == "mG" and rec["n_positions"] == 21 and rec["converged"]
 
 
+@pytest.mark.slow
 def test_batch_units_input_file_gives_jaxcal_batch_the_same_results(tmp_path, run_cli):
     """`--input-out` writes the run as the one-CSV-with-a-unit-column input of `jaxcal batch`
     (the README's batch example); the CLI on it gives the example's own results."""

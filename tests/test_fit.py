@@ -14,6 +14,8 @@ from jaxcal.core import model
 from jaxcal.core.engines import ENGINES, LM, Optimistix, Robust, ThinShell
 from jaxcal.sim import simulator
 
+from _problems import engines_quick_first
+
 REF = 1000.0
 #: Every registered engine that ends at the least-squares optimum, and a user's optimistix solver.
 OPTIMUM_ENGINES = {**{n: e for n, e in ENGINES.items() if n != "ellipsoid"},
@@ -49,7 +51,7 @@ def _jitted(name):
     return _JITTED[name]
 
 
-@pytest.mark.parametrize("name", list(OPTIMUM_ENGINES))
+@pytest.mark.parametrize("name", engines_quick_first(OPTIMUM_ENGINES))
 def test_the_derivative_is_the_implicit_function_derivative(unit, name):
     y, v_ref, dvdy = unit
     f, jf, jr = _jitted(name)
@@ -61,7 +63,7 @@ def test_the_derivative_is_the_implicit_function_derivative(unit, name):
     assert np.max(np.abs(np.asarray(jr(y, REF)) - J) / scale) < 1e-12
 
 
-@pytest.mark.parametrize("name", list(OPTIMUM_ENGINES))
+@pytest.mark.parametrize("name", engines_quick_first(OPTIMUM_ENGINES))
 def test_the_derivative_matches_finite_differences(unit, name):
     """Central differences of the fitted vector (h = 0.01 mg, well inside the noise) against
     the derivative, for readings and the reference. Within 5e-5 of each parameter's largest
@@ -85,7 +87,7 @@ def test_the_derivative_matches_finite_differences(unit, name):
     np.testing.assert_allclose(dref[3:6], v[3:6] / REF, rtol=1e-6)
 
 
-@pytest.mark.parametrize("name", list(OPTIMUM_ENGINES))
+@pytest.mark.parametrize("name", engines_quick_first(OPTIMUM_ENGINES))
 def test_fit_vmaps_and_jits_with_its_gradient(unit, name):
     y, _, _ = unit
     engine = OPTIMUM_ENGINES[name]
@@ -97,6 +99,7 @@ def test_fit_vmaps_and_jits_with_its_gradient(unit, name):
     np.testing.assert_allclose(g[1], np.asarray(jf(ys[1], REF)[0])[3], rtol=1e-8, atol=1e-14)
 
 
+@pytest.mark.slow
 def test_second_derivatives_are_the_derivatives_of_the_first(unit):
     """Differentiated twice (a Hessian; a gradient of a sensitivity), the optimum moves with
     the data through the same rule. Known answer: sf is proportional to |y|, so its second
@@ -116,6 +119,7 @@ def test_second_derivatives_are_the_derivatives_of_the_first(unit):
         np.testing.assert_allclose(np.asarray(hvp(y, e / 1e-2)), fd, rtol=1e-4, atol=1e-5 * np.abs(fd).max())
 
 
+@pytest.mark.slow
 def test_nan_padding_is_safe_in_reverse_mode(unit):
     y, _, _ = unit
     padded = jnp.concatenate([y, jnp.full((5, 3), jnp.nan)])
@@ -133,7 +137,7 @@ def test_nan_padding_is_safe_in_reverse_mode(unit):
 UNCONVERGED = {"lm": LM(max_steps=1), "thinshell": ThinShell(rounds=1, sweeps=1, faithful_sweeps=1)}
 
 
-@pytest.mark.parametrize("name", list(UNCONVERGED))
+@pytest.mark.parametrize("name", engines_quick_first(UNCONVERGED))
 def test_an_unconverged_solve_has_a_nan_derivative(unit, name):
     y, _, _ = unit
     engine = UNCONVERGED[name]

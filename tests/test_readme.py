@@ -1,8 +1,11 @@
 """The README's output blocks are what their commands print (`tests/readme_blocks.py`)."""
 
+import pytest
+
 import readme_blocks
 
 
+@pytest.mark.slow  # runs every command the README shows: a quarter of the whole suite
 def test_readme_blocks_are_what_the_commands_print():
     problems = readme_blocks.check()
     assert not problems, "\n".join(problems)

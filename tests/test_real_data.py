@@ -343,6 +343,7 @@ def test_batch_cli_labels_counts_calibrations_by_their_reference(write_columns, 
 
 # --- 4. big inputs: row counts in buckets ----------------------------------------------------
 
+@pytest.mark.slow
 def test_files_of_different_lengths_in_one_bucket_compile_once():
     from jaxcal.apps import calibration
 

@@ -53,6 +53,7 @@ def test_the_recording_is_what_the_readme_says(recording):
     assert abs(np.median(dt) - 0.01) < 1e-4  # 100 Hz
 
 
+@pytest.mark.slow
 def test_adaptive_segmentation_is_within_2_percent_of_the_best_hand_tuned_thresholds(recording, choice):
     cost = lambda res: aseg._cost(res, "acc", G, "counts")
     grid = {}
@@ -72,6 +73,7 @@ def test_adaptive_segmentation_is_within_2_percent_of_the_best_hand_tuned_thresh
     assert choice.segment.noise.source == "initial rest"  # IMU-TK's 50 s rest at the start
 
 
+@pytest.mark.slow
 def test_counts_calibrate_into_m_per_s2(choice):
     xyz = _xyz(choice.segment)
     assert len(xyz) >= 30

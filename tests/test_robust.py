@@ -54,6 +54,7 @@ def test_robust_fit_rejects_displaced_positions_and_lists_them():
     assert any("outlier position" in w for w in rob.diagnostics["warnings"])
 
 
+@pytest.mark.slow
 def test_huber_is_also_available_and_better_than_plain():
     sim, y = _displaced()
     truth = np.asarray(model.to_vector(sim.truth["mag"]))
@@ -157,6 +158,7 @@ def test_robust_settings_are_checked():
             engines.Robust(**bad)
 
 
+@pytest.mark.slow
 def test_batch_takes_the_robust_engine_and_equals_calibrate():
     from jaxcal.apps.batch import calibrate_batch
 
