@@ -108,6 +108,11 @@ def test_the_reader_measures_the_noise_within_positions(write_columns):
     # one row per position and no sd columns: the file does not tell
     means = write_columns("means.csv", {"mag_x": y[:, 0], "mag_y": y[:, 1], "mag_z": y[:, 2]})
     assert np.isnan(read_positions(means).mean_sd)
+    # repeated rows without scatter (readings quantised to one count): no sd, not a zero one
+    twice = np.repeat(y, 2, axis=0)
+    flat = write_columns("flat.csv", {"position": np.repeat(np.arange(len(y)), 2), "mag_x": twice[:, 0],
+                                      "mag_y": twice[:, 1], "mag_z": twice[:, 2]})
+    assert np.isnan(read_positions(flat).mean_sd)
 
 
 def test_the_noise_within_positions_floors_the_robust_test_as_a_given_sd(write_columns, run_cli, tmp_path):

@@ -405,7 +405,7 @@ def _core(engine, has_init, has_intervals):
     return jax.jit(core)
 
 
-def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None, position_sd=jnp.nan):
+def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None, position_sd=math.nan):
     """Run `_core` on the rows padded to their bucket (`bucket_rows`), through the CLI's
     export cache (`_aot`) when that is active. Returns (Solved, summary dict of numpy
     arrays, identifiability at the start, at the fit, standardised residuals), per real row."""

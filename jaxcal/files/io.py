@@ -328,8 +328,9 @@ def position_mean_sd(table: Table, cols, ok, values, keys, counts) -> float:
     `<sensor>_sd` (or `sd`) and `samples` columns that `jaxcal segment` writes (the sample
     sd, largest axis, over √samples; the median over positions), else from several rows per
     `position` (their pooled scatter about the position means, largest axis, over √(median
-    rows per position)). NaN when the file gives neither. White noise only: the scatter of
-    position means about the model (hysteresis, temperature, a bump) can only be larger."""
+    rows per position)). NaN when the file gives neither, or gives no scatter at all (readings
+    quantised to one count). White noise only: the scatter of position means about the
+    model (hysteresis, temperature, a bump) can only be larger."""
     sd_col = cols[0][:-1] + "sd"  # acc_x -> acc_sd, x -> sd
     if table.has(sd_col, "samples"):
         sd, n = table.numeric([sd_col, "samples"], empty_as_nan=True)[ok].T
@@ -342,7 +343,8 @@ def position_mean_sd(table: Table, cols, ok, values, keys, counts) -> float:
     np.add.at(sums, inv, values)
     dev = values - (sums / np.bincount(inv)[:, None])[inv]
     dof = len(values) - (inv.max() + 1)
-    return float(np.sqrt((dev**2).sum(axis=0) / dof).max() / math.sqrt(np.median(counts)))
+    sd = float(np.sqrt((dev**2).sum(axis=0) / dof).max() / math.sqrt(np.median(counts)))
+    return sd if sd > 0 and math.isfinite(sd) else math.nan
 
 
 def read_pairs(path, *, drop_invalid: bool = False):

@@ -25,16 +25,16 @@ smallest residual first, each judged at the refit with those already back. (The 
 of a fit that left out the largest residuals is biased low — about 0.73 of the noise sd
 with 3 of 21 positions out, 0.88 with one — so each return rescales; returning all at once
 left 1.3 % of clean units differing from the plain fit on seed 0 of benchmarks/robust.py,
-one at a time 1.0 %.) The others are rejected for good. No position rejected: the answer is the plain
-fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
+one at a time 1.0 %.) The others are rejected for good. No position rejected: the answer
+is the plain fit, bit for bit. Else IRLS rounds with the loss on the positions kept.
 
 `k` is in units of the studentised noise sd; the loss acts only on the positions kept, so
 on a unit where nothing is rejected — 99.0–99.7 % of clean 21-position units on
 benchmarks/robust.py with the noise estimated, all 300 with the noise sd given
 (`run_kept`'s `noise_sd`, what `calibrate(noise_sd=...)` or `position_sd=...` passes) —
-the robust fit *is* the inner fit. Why a wrapper and not a registered method: it modifies any compressed-problem
-engine, and the registry's tables assert the least-squares optimum, which a robust fit by
-design is not.
+the robust fit *is* the inner fit. Why a wrapper and not a registered method: it modifies
+any compressed-problem engine, and the registry's tables assert the least-squares optimum,
+which a robust fit by design is not.
 """
 
 from __future__ import annotations
