@@ -247,9 +247,10 @@ def valid_rows(table: Table, values: np.ndarray, drop_invalid: bool) -> tuple[np
     return ok, int((~ok).sum())
 
 
-def group_mean(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def group_mean(keys: np.ndarray, values: np.ndarray, return_index: bool = False):
     """Average the rows of `values` that share a key; keys in order of first appearance.
-    Returns (unique keys, means, counts)."""
+    Returns (unique keys, means, counts), and with `return_index` each row's group index
+    (`means[index]` is the mean of its group)."""
     uniq, first, inv = np.unique(keys, return_index=True, return_inverse=True)
     order = np.argsort(first)
     rank = np.empty_like(order)
@@ -258,7 +259,8 @@ def group_mean(keys: np.ndarray, values: np.ndarray) -> tuple[np.ndarray, np.nda
     counts = np.bincount(idx, minlength=order.size)
     sums = np.zeros((order.size, values.shape[1]))
     np.add.at(sums, idx, values)
-    return uniq[order], sums / counts[:, None], counts
+    out = uniq[order], sums / counts[:, None], counts
+    return out + (idx,) if return_index else out
 
 
 @dataclasses.dataclass
@@ -310,9 +312,11 @@ def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = Fals
     ok, dropped = valid_rows(table, checked, drop_invalid)
     values = values[ok]
     if keys is not None:
-        ids, xyz, counts = group_mean(keys[ok], values)
+        ids, xyz, counts, idx = group_mean(keys[ok], values, return_index=True)
+        scatter = values - xyz[idx]  # each row about its position's mean
     else:
         ids, xyz, counts = np.arange(len(values)), values, np.ones(len(values), dtype=int)
+        scatter = None
     if len(xyz) < min_positions:
         raise InputError(
             f"{table.path}: {len(xyz)} position(s) after reading"
@@ -320,30 +324,28 @@ def read_positions(path, sensor: str | None = None, *, drop_invalid: bool = Fals
             + f"; the nine-parameter model needs at least {min_positions} (the paper uses 21 to 36)"
         )
     return Positions(xyz, sensor, units, ids, counts, dropped, table.path,
-                     position_mean_sd(table, cols, ok, values, keys, counts))
+                     position_mean_sd(table, cols, ok, scatter, counts))
 
 
-def position_mean_sd(table: Table, cols, ok, values, keys, counts) -> float:
+def position_mean_sd(table: Table, cols, ok, scatter, counts) -> float:
     """The per-axis sd of one position's mean, measured within the positions: from the
     `<sensor>_sd` (or `sd`) and `samples` columns that `jaxcal segment` writes (the sample
     sd, largest axis, over √samples; the median over positions), else from several rows per
     `position` (their pooled scatter about the position means, largest axis, over √(median
     rows per position)). NaN when the file gives neither, or gives no scatter at all (readings
     quantised to one count). White noise only: the scatter of position means about the
-    model (hysteresis, temperature, a bump) can only be larger."""
+    model (hysteresis, temperature, a bump) can only be larger. `ok`: the rows read;
+    `scatter`: each of them less its position's mean (None: one row per position);
+    `counts`: rows per position."""
     sd_col = cols[0][:-1] + "sd"  # acc_x -> acc_sd, x -> sd
     if table.has(sd_col, "samples"):
         sd, n = table.numeric([sd_col, "samples"], empty_as_nan=True)[ok].T
         good = np.isfinite(sd) & (sd > 0) & np.isfinite(n) & (n >= 2)
         return float(np.median(sd[good] / np.sqrt(n[good]))) if good.any() else math.nan
-    if keys is None or not np.any(counts >= 2):
+    if scatter is None or not np.any(counts >= 2):
         return math.nan
-    _, inv = np.unique(keys[ok], return_inverse=True)
-    sums = np.zeros((inv.max() + 1, values.shape[1]))
-    np.add.at(sums, inv, values)
-    dev = values - (sums / np.bincount(inv)[:, None])[inv]
-    dof = len(values) - (inv.max() + 1)
-    sd = float(np.sqrt((dev**2).sum(axis=0) / dof).max() / math.sqrt(np.median(counts)))
+    dof = len(scatter) - len(counts)
+    sd = float(np.sqrt((scatter**2).sum(axis=0) / dof).max() / math.sqrt(np.median(counts)))
     return sd if sd > 0 and math.isfinite(sd) else math.nan
 
 
