@@ -441,7 +441,7 @@ def test_uses_lapack_matches_the_compiled_program(name):
     import re
 
     engine = ENGINES[name]
-    args = (jnp.ones((8, 12, 3)), jnp.ones((8, 12), bool), jnp.ones(8), jnp.ones(8), jnp.ones(8))
+    args = (jnp.ones((8, 12, 3)), jnp.ones((8, 12), bool), jnp.ones(8), jnp.ones(8), jnp.full(8, jnp.nan), jnp.ones(8))
     txt = batch._unit_function(engine, False, True).lower(*args).as_text()
     assert bool(re.search(r"lapack", txt)) == engine.uses_lapack
 

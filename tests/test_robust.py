@@ -205,3 +205,104 @@ def test_the_batch_reports_the_noise_of_the_kept_positions_too():
     r = calibrate_batch([y], FIELD, method=engines.Robust())
     single = _quiet(jaxcal.calibrate, y, FIELD, robust="cauchy")
     assert float(r.noise_sd[0]) == pytest.approx(single.noise_sd, rel=1e-9)
+
+
+def test_the_batch_reader_measures_the_noise_within_each_units_positions(write_columns, tmp_path):
+    # The per-unit form of the reader's `mean_sd`: one definition (`io.group_mean_sd`).
+    from jaxcal.files.batch_input import read_batch
+    from jaxcal.files.io import read_positions
+
+    y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=385).mag
+    one = read_positions(_samples_file(write_columns, y, name="one.csv"))
+    rng = np.random.default_rng(1)
+    n = 50
+    cols = {k: [] for k in ("unit", "position", "mag_x", "mag_y", "mag_z")}
+    for unit, sd in (("a", POS_SD), ("b", 3 * POS_SD)):
+        e = rng.normal(scale=sd * np.sqrt(n), size=(len(y), n, 3))
+        rows = (y[:, None, :] + e).reshape(-1, 3)
+        cols["unit"] += [unit] * len(rows)
+        cols["position"] += list(np.repeat(np.arange(len(y)), n))
+        for j, a in enumerate("xyz"):
+            cols[f"mag_{a}"] += list(rows[:, j])
+    cols["unit"] += ["means"] * len(y)  # one row per position: the file does not tell
+    cols["position"] += list(np.arange(len(y)))
+    for j, a in enumerate("xyz"):
+        cols[f"mag_{a}"] += list(y[:, j])
+    got = read_batch(write_columns("units.csv", cols)).position_sd
+    assert got[0] == pytest.approx(POS_SD, rel=0.15) and got[1] == pytest.approx(3 * POS_SD, rel=0.15)
+    assert np.isnan(got[2])
+    # each unit alone gives what read_positions gives for its file
+    for i, unit in enumerate(("a", "b")):
+        sel = np.array(cols["unit"]) == unit
+        alone = write_columns(f"{unit}.csv", {k: np.array(v)[sel] for k, v in cols.items() if k != "unit"})
+        assert got[i] == pytest.approx(read_positions(alone).mean_sd, rel=1e-12)
+    # segment's columns per unit; a directory of per-unit files
+    sd = np.full(len(y), 0.9)
+    seg = {"unit": np.repeat(["s", "t"], len(y)), "position": np.tile(np.arange(len(y)), 2),
+           "mag_x": np.tile(y[:, 0], 2), "mag_y": np.tile(y[:, 1], 2), "mag_z": np.tile(y[:, 2], 2),
+           "samples": np.full(2 * len(y), 81), "mag_sd": np.concatenate([sd, 2 * sd])}
+    assert read_batch(write_columns("seg.csv", seg)).position_sd == pytest.approx([0.1, 0.2], rel=1e-12)
+    d = tmp_path / "units"
+    d.mkdir()
+    (d / "one.csv").write_bytes((tmp_path / "one.csv").read_bytes())
+    (d / "two.csv").write_text("mag_x,mag_y,mag_z\n" + "\n".join(",".join(map(str, r)) for r in y) + "\n")
+    (d / "bad.csv").write_text("nothing,here\n1,2\n")
+    got = read_batch(d)
+    assert list(got.unit) == ["bad", "one", "two"]
+    assert np.isnan(got.position_sd[0]) and got.position_sd[1] == pytest.approx(one.mean_sd, rel=1e-12)
+    assert np.isnan(got.position_sd[2])
+
+
+def test_an_npz_position_sd_is_read_and_checked(tmp_path):
+    from jaxcal.files.batch_input import read_batch
+
+    y = np.stack([simulator.simulate(sensor="mag", seed=s).mag for s in (0, 1)])
+    np.savez(tmp_path / "ok.npz", positions=y, position_sd=[0.1, np.nan])
+    got = read_batch(tmp_path / "ok.npz").position_sd
+    assert got[0] == 0.1 and np.isnan(got[1])
+    np.savez(tmp_path / "none.npz", positions=y)
+    assert np.isnan(read_batch(tmp_path / "none.npz").position_sd).all()
+    for name, bad in (("short", [0.1]), ("negative", [0.1, -1.0]), ("zero", [0.0, 0.1]), ("inf", [np.inf, 0.1])):
+        np.savez(tmp_path / f"{name}.npz", positions=y, position_sd=bad)
+        with pytest.raises(InputError, match="'position_sd' must hold one positive number"):
+            read_batch(tmp_path / f"{name}.npz")
+
+
+def test_calibrate_batch_checks_position_sd():
+    from jaxcal.apps.batch import calibrate_batch
+
+    y = np.stack([simulator.simulate(sensor="mag", seed=s).mag for s in (0, 1)])
+    for bad in (0.0, -1.0, [0.1, np.inf]):
+        with pytest.raises(ValueError, match="position_sd must be a positive number"):
+            calibrate_batch(y, FIELD, method=engines.Robust(), position_sd=bad)
+    with pytest.raises(InputError, match="position_sd must be a number or one per unit"):
+        calibrate_batch(y, FIELD, method=engines.Robust(), position_sd=[0.1, 0.1, 0.1])
+
+
+@pytest.mark.slow
+def test_batch_robust_floors_its_test_by_the_noise_within_each_units_positions(write_columns, run_cli, tmp_path):
+    # Seed 385 (above) as two units of one batch file: its samples, and its position means.
+    # As with calibrate, the unit of samples is the plain fit bit for bit and says the sd
+    # its test used; the unit of means rejects its clean position 12.
+    y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=385).mag
+    n = 100
+    rng = np.random.default_rng(0)
+    e = rng.normal(scale=POS_SD * np.sqrt(n), size=(len(y), n, 3))
+    rows = (y[:, None, :] + e - e.mean(axis=1, keepdims=True)).reshape(-1, 3)
+    both = np.concatenate([rows, y])
+    path = write_columns("units.csv", {"unit": ["samples"] * len(rows) + ["means"] * len(y),
+                                       "position": np.concatenate([np.repeat(np.arange(len(y)), n), np.arange(len(y))]),
+                                       "mag_x": both[:, 0], "mag_y": both[:, 1], "mag_z": both[:, 2]})
+    got = {}
+    for robust in ((), ("--robust", "cauchy")):
+        d = tmp_path / f"json{len(robust)}"
+        code, _, err = run_cli("batch", path, "--reference", str(FIELD), "--out", tmp_path / "r.csv",
+                               "--json-dir", d, *robust)
+        assert code == 0, err
+        for unit in ("samples", "means"):
+            got[unit, bool(robust)] = json.loads((d / f"{unit}.json").read_text())
+    assert got["samples", True]["params"] == got["samples", False]["params"]
+    assert got["means", True]["params"] != got["means", False]["params"]
+    assert got["samples", True]["diagnostics"]["position_sd"] == pytest.approx(POS_SD, rel=0.1)
+    assert "position_sd" not in got["means", True]["diagnostics"]
+    assert "position_sd" not in got["samples", False]["diagnostics"]

@@ -64,7 +64,7 @@ def add_arguments(p):
     from .calibrate import add_robust_argument, add_units_arguments
 
     add_units_arguments(p)
-    add_robust_argument(p, within=False)
+    add_robust_argument(p, per_unit=True)
     p.add_argument("--dask", metavar="ADDRESS", help="run the chunks on a Dask cluster (scheduler address)")
     p.add_argument("--chunk-size", type=int, default=None, metavar="N", help="units per jitted call")
     p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
@@ -163,7 +163,7 @@ def run(args):
         engine = Robust(inner=engine, loss=args.robust)
     try:
         res = calibrate_batch(inp.positions, ref, mask=inp.mask, unit=inp.unit, method=engine,
-                              noise_sd=args.noise_sd, drop_invalid=args.drop_invalid, qa=qa,
+                              noise_sd=args.noise_sd, position_sd=inp.position_sd, drop_invalid=args.drop_invalid, qa=qa,
                               chunk_size=args.chunk_size, client=client, progress=args.progress,
                               input_units=args.input_units)
     finally:

@@ -71,11 +71,11 @@ def output_units(args, column_units, reference, sensor):
     return column_units or named, None
 
 
-def add_robust_argument(p, within: bool = True):
-    """--robust; `within`: the command floors the outlier test by the noise within the
-    positions when the file gives it (`calibrate`; the batch does not)."""
-    where = (", or a file that gives the noise within its positions (the samples and <sensor>_sd columns of "
-             "jaxcal segment, or several rows per position)") if within else ""
+def add_robust_argument(p, per_unit: bool = False):
+    """--robust; `per_unit`: the batch, which reads the noise within each unit's positions."""
+    where = (", or an input that gives the noise within its positions (the samples and <sensor>_sd columns of "
+             "jaxcal segment, or several rows per position" + (" of a unit; an NPZ's position_sd" if per_unit else "")
+             + ")")
     p.add_argument("--robust", choices=("huber", "cauchy"), default=None,
                    help="a robust fit (IRLS around --method) that outlier positions do not pull; with --noise-sd"
                         + where + ", its outlier test has a normal tail "

@@ -48,11 +48,17 @@ class BatchInput:
     mag: np.ndarray | None = None
     run: np.ndarray | None = None
     azimuth_deg: np.ndarray | None = None
+    #: (n,) per-axis sd of one position's mean, measured within each unit's positions
+    #: (`io.group_mean_sd`: the segment file's sd and samples columns, or several rows per
+    #: position); NaN where the input does not tell. What `--robust` floors its outlier test by.
+    position_sd: np.ndarray | None = None
 
 
 NPZ_KEYS = """NPZ input: `positions` (n, m, 3) float — or `acc` / `mag` (n, m, 3), chosen by
 --sensor, both for --compass —; optional `mask` (n, m) bool (True: the position counts);
-optional `unit` (n,) names (default 0 … n−1); for --compass optional `run` (n, m) integer
+optional `unit` (n,) names (default 0 … n−1); optional `position_sd` (n,) the per-axis sd of
+one position's mean measured within each unit's positions (NaN: unknown; floors --robust's
+outlier test); for --compass optional `run` (n, m) integer
 run labels (negative: no run) and `azimuth_deg` (n, m) (NaN: none)."""
 
 
@@ -88,17 +94,18 @@ def read_batch(path, sensor: str | None = None, *, drop_invalid: bool = False,
     from .io import read_table
 
     table = read_table(path)
-    names, xyz, sensor, units, dropped = _table_units(table, sensor, drop_invalid, _stem(path), compass)
-    return _batch_input(xyz, names, sensor, units, path, dropped, {}, compass)
+    names, xyz, sensor, units, dropped, within = _table_units(table, sensor, drop_invalid, _stem(path), compass)
+    return _batch_input(xyz, names, sensor, units, path, dropped, {}, compass, within)
 
 
-def _batch_input(parts, names, sensor, units, path, dropped, errors, compass):
+def _batch_input(parts, names, sensor, units, path, dropped, errors, compass, position_sd=None):
     """The `BatchInput` of per-unit value arrays (columns: the sensor's three, or for a
     compass acc, mag, run code, azimuth)."""
     names = np.array(names, dtype=object)
     if compass is None:
         y, mask = pad_units(parts)
-        return BatchInput(y, mask, names, sensor, units, path, dropped, errors)
+        sd = np.full(len(names), np.nan) if position_sd is None else np.asarray(position_sd, float)
+        return BatchInput(y, mask, names, sensor, units, path, dropped, errors, position_sd=sd)
     v, mask = pad_units(parts, 8)
     run = np.where(mask, np.nan_to_num(v[:, :, 6], nan=-1.0), -1.0).astype(int) if compass.run else None
     az = v[:, :, 7] if compass.azimuth else None
@@ -141,11 +148,11 @@ def _first_of_groups(path, keys, aux):
 
 
 def _table_units(table, sensor, drop_invalid, default_name, compass=None):
-    """(names, list of (m_i, k), sensor, units, dropped) of one table; units in order of
-    first appearance, positions within a unit too. A unit all of whose rows are dropped
-    keeps its name, with no positions. k = 3, or 8 for a compass (acc, mag, run code,
-    azimuth)."""
-    from .io import group_mean, sensor_columns
+    """(names, list of (m_i, k), sensor, units, dropped, position_sd (units,)) of one table;
+    units in order of first appearance, positions within a unit too. A unit all of whose
+    rows are dropped keeps its name, with no positions. k = 3, or 8 for a compass (acc, mag,
+    run code, azimuth). position_sd: `io.group_mean_sd` of each unit (NaN for a compass)."""
+    from .io import group_mean, group_mean_sd, sensor_columns
 
     if compass is None:
         cols, sensor, units = sensor_columns(table, sensor)
@@ -162,17 +169,22 @@ def _table_units(table, sensor, drop_invalid, default_name, compass=None):
     u_idx = rank[u_idx.reshape(-1)]
     keep = np.all(np.isfinite(values), axis=1) if drop_invalid else np.ones(len(values), bool)
     u_idx, values, aux = u_idx[keep], values[keep], aux[keep]
+    row_unit, scatter = u_idx, None
     if table.has("position"):
         pos = table.numeric(["position"], empty_as_nan=drop_invalid)[keep, 0]
         p_vals, p_idx = np.unique(pos, return_inverse=True)
         row_keys = u_idx * len(p_vals) + p_idx.reshape(-1)
-        keys, values, _ = group_mean(row_keys, values)
-        aux = _first_of_groups(table.path, row_keys, aux) if aux.shape[1] else np.zeros((len(values), 0))
+        keys, means, counts, idx = group_mean(row_keys, values, return_index=True)
+        aux = _first_of_groups(table.path, row_keys, aux) if aux.shape[1] else np.zeros((len(means), 0))
         u_idx = keys // len(p_vals)
+        scatter = (row_unit, values - means[idx], u_idx, counts)
+        values = means
+    within = (np.full(len(order), np.nan) if compass is not None
+              else group_mean_sd(table, cols, keep, row_unit, len(order), scatter))
     values = np.concatenate([values, aux], axis=1)
     by_unit = np.argsort(u_idx, kind="stable")
     split = np.cumsum(np.bincount(u_idx, minlength=len(order)))[:-1]
-    return list(uniq[order]), np.split(values[by_unit], split), sensor, units, int((~keep).sum())
+    return list(uniq[order]), np.split(values[by_unit], split), sensor, units, int((~keep).sum()), within
 
 
 def _read_directory(path, sensor, drop_invalid, compass=None):
@@ -181,23 +193,25 @@ def _read_directory(path, sensor, drop_invalid, compass=None):
     files = sorted(f for f in os.listdir(path) if f.lower().endswith(".csv"))
     if not files:
         raise InputError(f"{path}: no .csv files in the directory")
-    names, xyz, errors, dropped = [], [], {}, 0
+    names, xyz, errors, dropped, within = [], [], {}, 0, []
     found_sensor = found_units = None
     for i, f in enumerate(files):
         stem = os.path.splitext(f)[0]
         try:
             table = read_table(os.path.join(path, f))
-            _, parts, s, u, d = _table_units(table, sensor, drop_invalid, stem, compass)
+            _, parts, s, u, d, w = _table_units(table, sensor, drop_invalid, stem, compass)
             if len(parts) != 1:
                 raise InputError(f"{f}: a per-unit file must hold one unit, its unit column has {len(parts)}")
             xyz.append(parts[0])
+            within.append(w[0])
             found_sensor, found_units = found_sensor or s, found_units or u
             dropped += d
         except InputError as e:
             xyz.append(np.zeros((0, 3 if compass is None else 8)))
             errors[i] = str(e).splitlines()[0]
+            within.append(np.nan)
         names.append(stem)
-    return _batch_input(xyz, names, sensor or found_sensor, found_units, path, dropped, errors, compass)
+    return _batch_input(xyz, names, sensor or found_sensor, found_units, path, dropped, errors, compass, within)
 
 
 def _read_npz(path, sensor):
@@ -218,7 +232,13 @@ def _read_npz(path, sensor):
         if mask.shape != y.shape[:2]:
             raise InputError(f"{path}: 'mask' must be {y.shape[:2]}, got {mask.shape}")
         names = _npz_names(data, path, len(y))
-    return BatchInput(y, mask, names, sensor, SENSOR_UNITS.get(sensor), path)
+        sd = np.full(len(y), np.nan)
+        if "position_sd" in data.files:
+            sd = np.asarray(data["position_sd"], dtype=float)
+            if sd.shape != (len(y),) or not np.all(np.isnan(sd) | (np.isfinite(sd) & (sd > 0))):
+                raise InputError(f"{path}: 'position_sd' must hold one positive number (or NaN: unknown) per unit "
+                                 f"({len(y)}), got shape {sd.shape}")
+    return BatchInput(y, mask, names, sensor, SENSOR_UNITS.get(sensor), path, position_sd=sd)
 
 
 def _npz_names(data, path, n):

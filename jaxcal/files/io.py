@@ -337,16 +337,51 @@ def position_mean_sd(table: Table, cols, ok, scatter, counts) -> float:
     model (hysteresis, temperature, a bump) can only be larger. `ok`: the rows read;
     `scatter`: each of them less its position's mean (None: one row per position);
     `counts`: rows per position."""
+    rows = np.zeros(int(np.count_nonzero(ok)), dtype=int)
+    if scatter is not None:
+        scatter = (rows, scatter, np.zeros(len(counts), dtype=int), counts)
+    return float(group_mean_sd(table, cols, ok, rows, 1, scatter)[0])
+
+
+def group_mean_sd(table: Table, cols, ok, group, n_groups: int, scatter=None) -> np.ndarray:
+    """`position_mean_sd` of each of `n_groups` groups of rows (the units of a batch file):
+    `group` (rows read,) the group of each row read (`ok` marks them in the table);
+    `scatter` None (one row per position) or (group of each row, each row less its
+    position's mean, group of each position, rows per position). (n_groups,), NaN where
+    a group's file tells nothing."""
+    out = np.full(n_groups, np.nan)
     sd_col = cols[0][:-1] + "sd"  # acc_x -> acc_sd, x -> sd
     if table.has(sd_col, "samples"):
         sd, n = table.numeric([sd_col, "samples"], empty_as_nan=True)[ok].T
         good = np.isfinite(sd) & (sd > 0) & np.isfinite(n) & (n >= 2)
-        return float(np.median(sd[good] / np.sqrt(n[good]))) if good.any() else math.nan
-    if scatter is None or not np.any(counts >= 2):
-        return math.nan
-    dof = len(scatter) - len(counts)
-    sd = float(np.sqrt((scatter**2).sum(axis=0) / dof).max() / math.sqrt(np.median(counts)))
-    return sd if sd > 0 and math.isfinite(sd) else math.nan
+        med = _group_median(sd[good] / np.sqrt(np.where(good, n, 1.0)[good]), group[good], n_groups)
+        return np.where(np.bincount(group[good], minlength=n_groups) > 0, med, np.nan)
+    if scatter is None:
+        return out
+    row_group, sc, pos_group, counts = scatter
+    rows = np.bincount(row_group, minlength=n_groups)
+    positions = np.bincount(pos_group, minlength=n_groups)
+    several = np.bincount(pos_group, weights=counts >= 2, minlength=n_groups) > 0
+    ss = np.stack([np.bincount(row_group, weights=sc[:, j] ** 2, minlength=n_groups) for j in range(sc.shape[1])], 1)
+    dof = rows - positions
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd = np.sqrt(ss.max(axis=1) / dof) / np.sqrt(_group_median(counts.astype(float), pos_group, n_groups))
+    return np.where(several & (dof > 0) & np.isfinite(sd) & (sd > 0), sd, np.nan)
+
+
+def _group_median(values: np.ndarray, group: np.ndarray, n_groups: int) -> np.ndarray:
+    """The median of `values` within each group (NaN for an empty one)."""
+    out = np.full(n_groups, np.nan)
+    if not len(values):
+        return out
+    order = np.lexsort((values, group))
+    v, g = values[order], group[order]
+    counts = np.bincount(g, minlength=n_groups)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    has = counts > 0
+    lo, hi = start + (counts - 1) // 2, start + counts // 2
+    out[has] = 0.5 * (v[lo[has]] + v[hi[has]])
+    return out
 
 
 def read_pairs(path, *, drop_invalid: bool = False):

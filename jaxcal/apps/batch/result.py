@@ -11,7 +11,7 @@ import numpy as np
 from ...core import diagnostics as dg
 from ...core import model
 from ...core import status as st
-from ...core.engines import AbstractEngine
+from ...core.engines import AbstractEngine, Robust
 from ...core.model import MIN_POSITIONS
 from .. import checks
 
@@ -126,6 +126,7 @@ class BatchResult:
     qa: QA
     notes: dict = dataclasses.field(default_factory=dict)  # unit index → why it was not read
     input_units: str | None = None  # 'counts': see calibrate_batch
+    position_sd: np.ndarray | None = None  # (n,) what calibrate_batch was given (NaN: unknown)
 
     def __len__(self):
         return len(self.unit)
@@ -235,6 +236,9 @@ class BatchResult:
         diagnostics = report(self.engine.label, reason, converged, v, self.coverage_before[i], self.coverage_after[i],
                              self.condition_number[i], self.planarity[i], n_positions=int(self.n_positions[i]),
                              noise_given=self.noise_sd_given)
+        ps = None if self.position_sd is None else float(self.position_sd[i])
+        if ps is not None and math.isfinite(ps) and isinstance(self.engine, Robust):
+            diagnostics["position_sd"] = ps  # as calibrate's: what the outlier test was floored by
         crb = crb_dict(self.crb_sd[i])
         ev = int(self.evaluations[i])
         return Calibration(

@@ -35,7 +35,7 @@ def _next_chunk(n: int, chunk_size: int, n_dev: int) -> int:
 
 
 def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, noise_sd=None,
-                    drop_invalid: bool = False, qa: QA | None = None, chunk_size: int | None = None,
+                    position_sd=None, drop_invalid: bool = False, qa: QA | None = None, chunk_size: int | None = None,
                     devices=None, client=None, progress: bool | None = None,
                     input_units: str | None = None) -> BatchResult:
     """Calibrate many units at once.
@@ -44,6 +44,9 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
     - `positions`: (n, m, 3) raw readings (any array-like with `.shape` and slicing), or a
       list of (m_i, 3) arrays; `reference`: |y|, one number or one per unit (n,).
     - `method` (a name or an engine object), `noise_sd` (one or per unit): as `calibrate`.
+    - `position_sd`: one or per unit (NaN: unknown for that unit), as `calibrate`'s: the
+      noise measured within the positions (`BatchInput.position_sd`), which floors a
+      `Robust` engine's outlier test where `noise_sd` is not given.
     - `mask`: (n, m) bool, the positions that count (for units with fewer positions).
     - `unit`: n names (default "0", "1", ...).
     - `drop_invalid`: skip NaN/infinite positions instead of refusing the unit.
@@ -61,7 +64,7 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
     flagged (see the module docstring), never raised.
     """
     checks.host_only("jaxcal.calibrate_batch", "jax.vmap(lambda y, mask: jaxcal.fit(y, reference, engine, mask=mask))",
-                     positions, reference, mask, noise_sd)
+                     positions, reference, mask, noise_sd, position_sd)
     engine = engines.get(method)
     input_units = checks.check_input_units(input_units)
     qa = qa or QA()
@@ -82,6 +85,9 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
     if noise_sd is not None:
         for v in np.unique(noise):
             checks.check_noise_sd(v)
+    within = _per_unit(np.nan if position_sd is None else position_sd, n, "position_sd")
+    for v in np.unique(within[~np.isnan(within)]):
+        checks.check_noise_sd(v, "position_sd")
     unit = np.array([str(i) for i in range(n)] if unit is None else [str(u) for u in unit], dtype=object)
     if len(unit) != n:
         raise InputError(f"{len(unit)} unit names for {n} units")
@@ -108,15 +114,16 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
             msk[: stop - start, :m] = True if mask is None else mask[start:stop]
         ref = np.ones(chunk)
         ref[: stop - start] = reference[start:stop]
-        ns = np.full(chunk, np.nan)
+        ns, ps = np.full(chunk, np.nan), np.full(chunk, np.nan)
         ns[: stop - start] = noise[start:stop]
+        ps[: stop - start] = within[start:stop]
         if input_units is not None and stop > start:
             k = np.ones(chunk)
             r = checks.sphere_fits(y[: stop - start], msk[: stop - start])[1]
             k[: stop - start] = np.where(r > 0, ref[: stop - start] / np.where(r > 0, r, 1.0), 1.0)
             scale[start:stop] = k[: stop - start]
-            y, ns = y * k[:, None, None], ns * k
-        return stop, (y, msk, ref, ns)
+            y, ns, ps = y * k[:, None, None], ns * k, ps * k
+        return stop, (y, msk, ref, ns, ps)
 
     def store(start, stop, res):
         for k in out:
@@ -148,7 +155,7 @@ def calibrate_batch(positions, reference, *, method="lm", mask=None, unit=None, 
         out["vector"] = out["vector"] * f
         out["crb_sd"] = out["crb_sd"] * f
         out["noise_sd"] = out["noise_sd"] / scale
-    r = BatchResult(engine=engine, unit=unit, reference=reference,
+    r = BatchResult(engine=engine, unit=unit, reference=reference, position_sd=within,
                     noise_sd_given=noise_sd is not None, qa=qa, input_units=input_units, **out)
     r.flags |= qa_flags(r, qa)
     return r

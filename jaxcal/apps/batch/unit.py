@@ -59,10 +59,12 @@ def median_norms(y, mask) -> np.ndarray:
     return np.where(n > 0, (lo + hi) / 2, np.nan)
 
 
-def _unit(y, mask, reference, noise_sd, med, radius=None, *, engine, drop_invalid):
-    """Check, sanitise, fit and describe one unit (vmapped over units); `med` is its
-    `median_norms`, `radius` its fitted sphere radius (`checks.sphere_fits`, what
-    `check_inputs` compares with the reference; None: the traced sphere fit's)."""
+def _unit(y, mask, reference, noise_sd, position_sd, med, radius=None, *, engine, drop_invalid):
+    """Check, sanitise, fit and describe one unit (vmapped over units); `position_sd` the
+    noise measured within its positions (NaN: unknown), which floors a robust engine's
+    outlier test where `noise_sd` is NaN (as `calibrate`); `med` is its `median_norms`,
+    `radius` its fitted sphere radius (`checks.sphere_fits`, what `check_inputs` compares
+    with the reference; None: the traced sphere fit's)."""
     m = y.shape[0]
     finite = jnp.all(jnp.isfinite(y), axis=-1)
     use = mask & finite
@@ -88,7 +90,8 @@ def _unit(y, mask, reference, noise_sd, med, radius=None, *, engine, drop_invali
     ys = jnp.where(refused, fill, y0)
     ms = use | refused
     problem = pb.compress(ys, ref, ms)
-    sol, sm = robust.solve_and_summarise(engine, ys, ref, ms, noise_sd, problem)
+    sol, sm = robust.solve_and_summarise(engine, ys, ref, ms, noise_sd, problem,
+                                         test_sd=jnp.where(jnp.isnan(noise_sd), position_sd, noise_sd))
     # Identifiability and plausibility at the fit, as calibrate's checks.check_identifiable.
     centre, rad = pb.sphere_fit(ys, ms)
     v0 = pb.initial_vector(ys, ref, ms, problem)
@@ -209,11 +212,11 @@ class _Sharded:
         self.fn = _unit_function(engine, drop_invalid, _is_cpu(devices))
         self.sharding = NamedSharding(Mesh(np.array(devices), ("units",)), P("units"))
 
-    def launch(self, y, mask, reference, noise_sd):
+    def launch(self, y, mask, reference, noise_sd, position_sd):
         """Start the chunk on every device (asynchronous); `collect` waits for it. The
         median |y| of each unit is computed here, on the host, while the devices may still
         be running the previous chunk."""
-        args = (y, mask, reference, noise_sd, median_norms(y, mask), sphere_fits(y, mask)[1])
+        args = (y, mask, reference, noise_sd, position_sd, median_norms(y, mask), sphere_fits(y, mask)[1])
         placed = [jax.device_put(a, self.sharding) for a in args]
         shards = [sorted(x.addressable_shards, key=lambda s: s.index[0].start or 0) for x in placed]
         return [self.fn(*(s.data for s in per_device)) for per_device in zip(*shards)]
@@ -224,12 +227,12 @@ class _Sharded:
         return _unpack(*(np.concatenate([o[j] for o in host]) for j in range(2)))
 
 
-def compute_chunk(y, mask, reference, noise_sd, *, engine: AbstractEngine, drop_invalid: bool,
+def compute_chunk(y, mask, reference, noise_sd, position_sd, *, engine: AbstractEngine, drop_invalid: bool,
                   devices=None) -> dict:
-    """Run one chunk: y (c, m, 3), mask (c, m), reference and noise_sd (c,). Returns the
+    """Run one chunk: y (c, m, 3), mask (c, m), reference, noise_sd and position_sd (c,). Returns the
     per-unit outputs as numpy arrays. This is what a Dask worker runs (on its own devices)."""
     run = _Sharded(engine, drop_invalid, _devices_for(devices, len(y), engine))
-    return run.collect(run.launch(y, mask, reference, noise_sd))
+    return run.collect(run.launch(y, mask, reference, noise_sd, position_sd))
 
 
 def _devices_for(devices, chunk: int, engine: AbstractEngine) -> tuple:
