@@ -1,6 +1,6 @@
-"""The CLI's export cache (`jaxcal._aot`): a warm call loads the exported program from its
-file (the function is not traced again) and gives the same numbers; a damaged file is
-exported afresh and replaced."""
+"""The CLI's export cache (`jaxcal._aot`): a warm call loads the kept executable (or the
+exported program) from its file (the function is not traced again) and gives the same
+numbers; a damaged file is set aside or exported afresh and replaced."""
 
 from __future__ import annotations
 
@@ -16,16 +16,19 @@ from jaxcal import _aot
 
 @pytest.fixture
 def cache(tmp_path):
-    before = _aot._DIR
+    before = _aot._DIR, _aot._EXE_DIR
     _aot.activate(str(tmp_path))
     yield tmp_path / "exported"
-    _aot._DIR = before
+    _aot._DIR, _aot._EXE_DIR = before
 
 
-def _program(traces):
+def _program(traces, k=1.0):
+    """A jitted program; `k` makes its HLO its own (JAX's persistent cache, shared by the
+    run's tests, then cannot already hold it: see `_aot._compile_and_keep`)."""
+
     def f(x, y):
         traces.append(1)
-        return (jnp.sin(x) @ y, jnp.sum(y))
+        return (jnp.sin(k * x) @ y, jnp.sum(y))
 
     return jax.jit(f)
 
@@ -55,6 +58,8 @@ def test_a_damaged_file_is_exported_afresh_and_replaced(cache):
     _aot.call("demo", _program([]), (x, y))
     (path,) = list(cache.iterdir())
     path.write_bytes(b"not an exported program")
+    for exe in (cache.parent / "executables").iterdir():  # else the executable serves the call
+        exe.unlink()
     traces = []
     out = _aot.call("demo", _program(traces), (x, y))
     assert len(traces) == 1
@@ -68,3 +73,89 @@ def test_inactive_cache_is_plain_jit(cache, tmp_path):
     out = _aot.call("demo", _program(traces), (jnp.ones((2, 3)), jnp.ones(3)))
     assert len(traces) == 1 and not any(tmp_path.iterdir())
     np.testing.assert_allclose(np.asarray(out[1]), 3.0)
+
+
+def test_a_warm_call_runs_the_kept_executable_and_the_export_path_agrees(cache):
+    # The executable file: loaded and run with nothing traced or lowered; its numbers are
+    # those of the export path (the exported program compiled) bit for bit.
+    x, y = jnp.arange(6.0).reshape(2, 3), jnp.ones(3)
+    first = _aot.call("demo", _program([], 1.25), (x, y))
+    exes = list((cache.parent / "executables").iterdir())
+    assert len(exes) == 1 and exes[0].suffix == ".xla"
+    second = _aot.call("demo", _program([], 1.25), (x, y))
+    exes[0].unlink()
+    (cache.parent / "executables" / (exes[0].name + ".failed")).write_bytes(b"")  # the export path only
+    third = _aot.call("demo", _program([], 1.25), (x, y))
+    assert not exes[0].exists()
+    for a, b, c in zip(first, second, third):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(c))
+    assert len(second) == len(third) == 2
+
+
+def test_a_damaged_executable_is_set_aside_for_the_export_path(cache):
+    x, y = jnp.ones((2, 3)), jnp.arange(3.0)
+    _aot.call("demo", _program([], 1.5), (x, y))
+    (exe,) = list((cache.parent / "executables").iterdir())
+    exe.write_bytes(b"not an executable")
+    traces = []
+    out = _aot.call("demo", _program(traces, 1.5), (x, y))
+    assert traces == []  # the exported program is still good: not traced again
+    np.testing.assert_allclose(np.asarray(out[1]), 3.0)
+    names = sorted(p.name for p in (cache.parent / "executables").iterdir())
+    assert names == [exe.name + ".failed"]
+    again = _aot.call("demo", _program(traces, 1.5), (x, y))  # the marker holds: the export path, no new file
+    np.testing.assert_allclose(np.asarray(again[0]), np.asarray(out[0]))
+    assert sorted(p.name for p in (cache.parent / "executables").iterdir()) == names
+
+
+def test_a_program_the_persistent_cache_already_holds_keeps_no_executable(cache, tmp_path):
+    # jaxlib re-serializes an executable that JAX's cache loaded without its kernels: such a
+    # compilation keeps nothing (and no failure marker), and the numbers are the same.
+    if not jax.config.jax_compilation_cache_dir:
+        pytest.skip("JAX's persistent compilation cache is off in this run")
+    x, y = jnp.ones((2, 3)), jnp.arange(3.0)
+    first = _aot.call("demo", _program([], 1.75), (x, y))  # compiled afresh: kept, and now in JAX's cache
+    _aot.activate(str(tmp_path / "other"))  # a second export cache, the same JAX cache
+    second = _aot.call("demo", _program([], 1.75), (x, y))
+    assert not (tmp_path / "other" / "executables").exists()
+    np.testing.assert_array_equal(np.asarray(first[0]), np.asarray(second[0]))
+
+
+def test_a_program_with_a_lapack_call_keeps_no_executable(cache):
+    # LAPACK's kernels are set up by the export path (jaxlib initialises them when the
+    # exported call is lowered); a loaded executable would call them unset.
+    a = jnp.array([[2.0, 1.0], [1.0, 3.0]])
+    f = jax.jit(lambda m: (jnp.linalg.eigh(m)[0],))
+    first = _aot.call("lapack", f, (a,))
+    second = _aot.call("lapack", f, (a,))
+    assert not (cache.parent / "executables").exists() or not any((cache.parent / "executables").iterdir())
+    np.testing.assert_allclose(np.asarray(second[0]), np.linalg.eigvalsh(np.asarray(a)), rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(first[0]), np.asarray(second[0]))
+
+
+def test_a_warm_cli_calibrate_loads_neither_optimistix_nor_scipy(tmp_path):
+    # The start-up design (issue 13), as an event: the second `jaxcal calibrate` runs the
+    # kept executable, so it imports no optimistix or lineax (solver classes are loaded
+    # when a solve is traced) and no scipy (LAPACK's set-up, which only the export path
+    # needs). benchmarks/cli_startup.py measures what this buys.
+    import subprocess
+    import sys
+
+    from jaxcal.sim import simulator
+    from jaxcal.files.io import write_csv
+
+    y = simulator.simulate(sensor="acc", seed=1).acc
+    csv = tmp_path / "acc.csv"
+    write_csv(csv, {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    env = dict(os.environ, JAXCAL_CACHE_DIR=str(tmp_path / "cache"))
+    probe = ("import sys, jaxcal.cli as c; code = c.main(sys.argv[1:]); "
+             "print(sorted(m for m in ('optimistix', 'lineax', 'scipy') if m in sys.modules), file=sys.stderr); "
+             "sys.exit(code)")
+    cmd = [sys.executable, "-c", probe, "calibrate", str(csv), "--reference", "1000"]
+    runs = [subprocess.run(cmd, env=env, capture_output=True, text=True) for _ in range(2)]
+    for r in runs:
+        assert r.returncode == 0, r.stderr
+    assert "optimistix" in runs[0].stderr.splitlines()[-1]  # the first traced the solve
+    assert runs[1].stderr.splitlines()[-1] == "[]", runs[1].stderr
+    assert runs[0].stdout == runs[1].stdout

@@ -417,8 +417,10 @@ def _fit(y, reference, noise_sd, init, lo, hi, engine, rows=None, position_sd=ma
     mask = np.zeros(mb, bool)
     mask[:m] = True
     yp = np.concatenate([y, np.repeat(y[:1], mb - m, axis=0)])  # finite stand-ins, masked out
-    args = (jnp.asarray(yp), jnp.asarray(mask), jnp.asarray(reference, dtype=float),
-            jnp.asarray(noise_sd, dtype=float), jnp.asarray(position_sd, dtype=float)) + extra
+    # numpy, not jnp: jnp.asarray of a host array runs (and, in a fresh process, loads from
+    # the compilation cache) a small program of its own, ≈ 25 ms each at the CLI's start-up
+    args = (yp, mask, np.asarray(reference, dtype=float), np.asarray(noise_sd, dtype=float),
+            np.asarray(position_sd, dtype=float)) + extra
     leaves = [np.asarray(x) for x in _aot.call("calibrate", _core(*static), args, static=static)]
     n = len(Solved._fields)
     sm = dict(zip(dg.SUMMARY_KEYS, leaves[n:-3]))

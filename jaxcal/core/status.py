@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import equinox as eqx
 import numpy as np
-import optimistix as optx
 
 
 class Status(eqx.Enumeration):
@@ -63,7 +62,10 @@ _FROM_OPTIMISTIX = (
 
 def from_optimistix(result) -> Status:
     """The `Status` of an optimistix `RESULTS` item (traced); results not listed in
-    `_FROM_OPTIMISTIX` are `other`."""
+    `_FROM_OPTIMISTIX` are `other`. (optimistix is imported here, when a solve is traced:
+    reading a status on the host does not load it.)"""
+    import optimistix as optx
+
     out = Status.other
     for optx_name, ours in reversed(_FROM_OPTIMISTIX):
         if hasattr(optx.RESULTS, optx_name):

@@ -58,7 +58,7 @@ from .prior import Prior
 MODE_TOL = 1e-3
 #: Steps of the damped Newton search from each start.
 MAX_STEPS = 200
-#: Nielsen's damping (as `jaxcal.core.engines.lm`).
+#: Nielsen's damping (as `jaxcal.core.engines.lm_solver`).
 LAMBDA0, NU0 = 1e-3, 2.0
 #: The search's outcomes, by code (`Laplace.status`).
 STATUS = ("converged", "max_steps", "not_negative_definite", "past_prior_bound", "nonfinite")

@@ -35,8 +35,6 @@ from .dogleg import Dogleg as Dogleg
 from .ellipsoid import Ellipsoid as Ellipsoid
 from .gauss_newton import GaussNewton as GaussNewton
 from .lm import LM as LM
-from .lm import LevenbergMarquardt as LevenbergMarquardt
-from .optimistix import NormalCholesky as NormalCholesky
 from .optimistix import Optimistix as Optimistix
 from .robust import Robust as Robust
 from .thinshell import ThinShell as ThinShell
@@ -50,6 +48,19 @@ ENGINES: dict[str, AbstractEngine] = {e.name: e for e in (
     ThinShell(),
     Ellipsoid(),
 )}
+
+
+#: The solver classes jaxcal writes (optimistix/lineax subclasses), loaded on first access so
+#: that importing the engines (the CLI's start-up) does not import optimistix.
+_SOLVER_CLASSES = {"LevenbergMarquardt": "lm_solver", "NormalCholesky": "normal_cholesky"}
+
+
+def __getattr__(name):
+    if name in _SOLVER_CLASSES:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_SOLVER_CLASSES[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def get(method) -> AbstractEngine:

@@ -1,12 +1,14 @@
 """`Dogleg`: optimistix's Dogleg trust region, the linear solves by `NormalCholesky`."""
 
-import optimistix as optx
-
-from .optimistix import NormalCholesky, _Builtin
+from .optimistix import _Builtin
 
 
 class Dogleg(_Builtin):
     name = "dogleg"
 
     def solver(self):
+        import optimistix as optx
+
+        from .normal_cholesky import NormalCholesky
+
         return optx.Dogleg(rtol=self.rtol, atol=self.atol, linear_solver=NormalCholesky())

@@ -1,12 +1,14 @@
 """`GaussNewton`: optimistix's Gauss–Newton, the linear solves by `NormalCholesky`."""
 
-import optimistix as optx
-
-from .optimistix import NormalCholesky, _Builtin
+from .optimistix import _Builtin
 
 
 class GaussNewton(_Builtin):
     name = "gn"
 
     def solver(self):
+        import optimistix as optx
+
+        from .normal_cholesky import NormalCholesky
+
         return optx.GaussNewton(rtol=self.rtol, atol=self.atol, linear_solver=NormalCholesky())

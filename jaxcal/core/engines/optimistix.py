@@ -5,46 +5,18 @@ an `optx.OptaxMinimiser`. Least-squares solvers and minimisers both go through
 normalised parameters (`jaxcal.core.problem`), from the default start.
 
 The built-in `GaussNewton`, `Dogleg` and `BFGS` engines are this engine with a fixed solver
-(and `NormalCholesky`, a LAPACK-free linear solve, where the solver takes one)."""
+(and `NormalCholesky`, a LAPACK-free linear solve, where the solver takes one).
+
+optimistix is imported where a solve is traced or a solver checked, not when this module
+is: making an engine (the registry, the CLI's start-up) does not load it."""
 
 from __future__ import annotations
 
-import jax
-import jax.flatten_util
 import jax.numpy as jnp
-import lineax as lx
-import optimistix as optx
 
-from .. import _linalg
 from .. import problem as pb
 from .. import status as st
 from ._base import AbstractEngine, Solved
-
-
-class NormalCholesky(lx.AbstractLinearSolver):
-    """A lineax solver for the small least-squares systems of optimistix's Gauss–Newton and
-    Dogleg: the normal equations by the written-out Cholesky of `_linalg` (no LAPACK call
-    per unit under vmap). The Jacobian is already compressed (`Problem`), well scaled, and
-    at most 10 × 9 here."""
-
-    def init(self, operator, options):
-        return operator.as_matrix()
-
-    def compute(self, state, vector, options):
-        A = state
-        b, _ = jax.flatten_util.ravel_pytree(vector)
-        x = _linalg.spd_solve(_linalg.gram(A), A.T @ b)
-        ok = jnp.all(jnp.isfinite(x))
-        return x, lx.RESULTS.where(ok, lx.RESULTS.successful, lx.RESULTS.singular), {}
-
-    def transpose(self, state, options):
-        return state.T, options
-
-    def conj(self, state, options):
-        return state, options
-
-    def assume_full_rank(self):
-        return True
 
 
 def least_squares(solver, y, problem: pb.Problem, init, *, max_steps: int, options=None,
@@ -56,6 +28,8 @@ def least_squares(solver, y, problem: pb.Problem, init, *, max_steps: int, optio
     `gradient_test`, MINPACK's gradient test (`problem.GTOL`) settles it: at a least-squares
     optimum the residual is orthogonal to every Jacobian column. A "successful" solve that
     ended on non-finite numbers is not a calibration."""
+    import optimistix as optx
+
     v0 = pb.initial_vector(y, problem.reference, problem.mask, problem) if init is None else init
     u0 = pb.normalise(v0, problem.reference)
     sol = optx.least_squares(pb.compressed_residuals, solver, u0, problem, max_steps=max_steps, throw=False,
@@ -69,9 +43,6 @@ def least_squares(solver, y, problem: pb.Problem, init, *, max_steps: int, optio
     return Solved(v, st.code(status), sol.stats["num_steps"], jnp.asarray(-1))
 
 
-_SOLVER_TYPES = (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)
-
-
 class Optimistix(AbstractEngine):
     """Any optimistix least-squares solver or minimiser instance, with a step limit."""
 
@@ -81,7 +52,9 @@ class Optimistix(AbstractEngine):
     uses_lapack = True
 
     def __check_init__(self):
-        if not isinstance(self.solver, _SOLVER_TYPES):
+        import optimistix as optx
+
+        if not isinstance(self.solver, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
             raise ValueError(f"Optimistix(solver): solver must be an optimistix least-squares solver or minimiser "
                              f"instance (e.g. optx.LevenbergMarquardt(rtol=1e-8, atol=1e-10)), got "
                              f"{type(self.solver).__name__}")
