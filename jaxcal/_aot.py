@@ -120,16 +120,24 @@ def call(name: str, jitted, args: tuple, static=()):
         return jitted(*args)
 
 
-def _load(exe):
-    from jax.experimental import serialize_executable
+#: Executables loaded in this process, by file (loading one takes ≈ 0.5 s: `jaxcal segment`
+#: calibrates the same shape many times).
+_LOADED: dict = {}
 
-    with open(exe, "rb") as f:
-        blob, in_tree, out_tree = pickle.loads(f.read())
-    return serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
+
+def _load(exe):
+    if exe not in _LOADED:
+        from jax.experimental import serialize_executable
+
+        with open(exe, "rb") as f:
+            blob, in_tree, out_tree = pickle.loads(f.read())
+        _LOADED[exe] = serialize_executable.deserialize_and_load(blob, in_tree, out_tree)
+    return _LOADED[exe]
 
 
 def _give_up(exe) -> None:
     """No executable file for this program from now on: the export path serves it."""
+    _LOADED.pop(exe, None)
     for f, keep in ((exe, False), (exe + ".failed", True)):
         try:
             os.remove(f) if not keep else _write(os.path.dirname(exe), os.path.basename(f), b"")

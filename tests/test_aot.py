@@ -58,7 +58,7 @@ def test_a_damaged_file_is_exported_afresh_and_replaced(cache):
     _aot.call("demo", _program([]), (x, y))
     (path,) = list(cache.iterdir())
     path.write_bytes(b"not an exported program")
-    for exe in (cache.parent / "executables").iterdir():  # else the executable serves the call
+    for exe in (cache.parent / "executables").glob("*"):  # else the executable serves the call
         exe.unlink()
     traces = []
     out = _aot.call("demo", _program(traces), (x, y))
