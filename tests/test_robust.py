@@ -306,3 +306,12 @@ def test_batch_robust_floors_its_test_by_the_noise_within_each_units_positions(w
     assert got["samples", True]["diagnostics"]["position_sd"] == pytest.approx(POS_SD, rel=0.1)
     assert "position_sd" not in got["means", True]["diagnostics"]
     assert "position_sd" not in got["samples", False]["diagnostics"]
+
+
+def test_in_counts_the_position_sd_is_reported_in_the_readings_units():
+    # Counts are fitted scaled to the reference; the JSON's noise figures are the readings'.
+    y = simulator.simulate(preset="adis16405-random", sensor="mag", seed=2).mag
+    scale = 68.0  # counts per mG
+    cal = _quiet(jaxcal.calibrate, y * scale, FIELD, robust="cauchy", input_units="counts",
+                 position_sd=POS_SD * scale)
+    assert cal.diagnostics["position_sd"] == pytest.approx(POS_SD * scale, rel=1e-12)

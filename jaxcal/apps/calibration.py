@@ -197,9 +197,11 @@ def _to_input_units(cal: Calibration, k: float, input_units: str) -> Calibration
     """A calibration of data scaled by k → the calibration of the data as given."""
     v = np.asarray(model.to_vector(cal.params)) * _count_scale(k)
     crb = {key: (None if x is None else x * f) for (key, x), f in zip(cal.crb_sd.items(), _count_scale(k))}
+    diagnostics = {**cal.diagnostics, "input_scale": k}
+    if "position_sd" in diagnostics:  # in the readings' units, as noise_sd (and as the batch's)
+        diagnostics["position_sd"] = diagnostics["position_sd"] / k
     return dataclasses.replace(cal, params=model.from_vector(v), noise_sd=cal.noise_sd / k, crb_sd=crb,
-                               input_units=input_units,
-                               diagnostics={**cal.diagnostics, "input_scale": k})
+                               input_units=input_units, diagnostics=diagnostics)
 
 
 def _resolve_prior(prior, sensor, reference):
