@@ -390,8 +390,7 @@ def _core(engine, has_init, has_intervals):
         lo, hi = (next(it), next(it)) if has_intervals else (None, None)
         problem = pb.compress(y, reference, mask)  # shared by the solve and the summary
         out, sm = _robust.solve_and_summarise(engine, y, reference, mask, noise_sd, problem, i,
-                                              None if lo is None else (lo, hi),
-                                              jnp.where(jnp.isnan(noise_sd), position_sd, noise_sd))
+                                              None if lo is None else (lo, hi), position_sd)
         # Identifiability (issue 14) at the start and at the fit: CRB sd / plausible range.
         radius = pb.sphere_fit(y, mask)[1]
         v0 = pb.initial_vector(y, reference, mask, problem)

@@ -90,8 +90,7 @@ def _unit(y, mask, reference, noise_sd, position_sd, med, radius=None, *, engine
     ys = jnp.where(refused, fill, y0)
     ms = use | refused
     problem = pb.compress(ys, ref, ms)
-    sol, sm = robust.solve_and_summarise(engine, ys, ref, ms, noise_sd, problem,
-                                         test_sd=jnp.where(jnp.isnan(noise_sd), position_sd, noise_sd))
+    sol, sm = robust.solve_and_summarise(engine, ys, ref, ms, noise_sd, problem, position_sd=position_sd)
     # Identifiability and plausibility at the fit, as calibrate's checks.check_identifiable.
     centre, rad = pb.sphere_fit(ys, ms)
     v0 = pb.initial_vector(ys, ref, ms, problem)

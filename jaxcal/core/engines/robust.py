@@ -297,19 +297,22 @@ class Robust(AbstractEngine):
 KEPT_SUMMARY_KEYS = ("noise_sd_estimate", "noise_sd", "crb_sd", "condition_number")
 
 
-def solve_and_summarise(engine, y, reference, mask, noise_sd, problem, init=None, intervals=None, test_sd=None):
+def solve_and_summarise(engine, y, reference, mask, noise_sd, problem, init=None, intervals=None,
+                        position_sd=None):
     """`solve(engine, ...)` and `diagnostics.summary` of its fit, for `calibrate` and the
     batch alike. For a `Robust` engine the noise estimate, the CRB and the conditioning are
     those of the positions it kept (its rejected outliers would inflate the noise); σ, RMSE
-    and the residuals stay those of every position. `test_sd`: the noise sd its outlier
-    test is floored by (`run_kept`'s `noise_sd`; default `noise_sd`)."""
+    and the residuals stay those of every position. Its outlier test is floored by
+    `noise_sd` (`run_kept`'s), or where that is NaN (not given) by `position_sd`, the noise
+    measured within the positions (NaN or None: unknown)."""
     from ..diagnostics import summary
     from ._base import solve
 
     if not isinstance(engine, Robust):
         out = solve(engine, y, reference, mask=mask, init=init, problem=problem, intervals=intervals)
         return out, summary(out.vector, y, reference, mask, noise_sd, problem)
-    out, kept = engine.run_kept(y, problem, init, intervals, noise_sd if test_sd is None else test_sd)
+    test_sd = noise_sd if position_sd is None else jnp.where(jnp.isnan(noise_sd), position_sd, noise_sd)
+    out, kept = engine.run_kept(y, problem, init, intervals, test_sd)
     sm = summary(out.vector, y, reference, mask, noise_sd, problem)
     on_kept = summary(out.vector, y, reference, kept, noise_sd, pb.compress(y, reference, kept))
     return out, {**sm, **{k: on_kept[k] for k in KEPT_SUMMARY_KEYS}}
