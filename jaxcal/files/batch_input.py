@@ -177,7 +177,7 @@ def _table_units(table, sensor, drop_invalid, default_name, compass=None):
         keys, means, counts, idx = group_mean(row_keys, values, return_index=True)
         aux = _first_of_groups(table.path, row_keys, aux) if aux.shape[1] else np.zeros((len(means), 0))
         u_idx = keys // len(p_vals)
-        scatter = (row_unit, values - means[idx], u_idx, counts)
+        scatter = (values - means[idx], u_idx, counts)
         values = means
     within = (np.full(len(order), np.nan) if compass is not None
               else group_mean_sd(table, cols, keep, row_unit, len(order), scatter))

@@ -339,31 +339,27 @@ def position_mean_sd(table: Table, cols, ok, scatter, counts) -> float:
     `counts`: rows per position."""
     rows = np.zeros(int(np.count_nonzero(ok)), dtype=int)
     if scatter is not None:
-        scatter = (rows, scatter, np.zeros(len(counts), dtype=int), counts)
+        scatter = (scatter, np.zeros(len(counts), dtype=int), counts)
     return float(group_mean_sd(table, cols, ok, rows, 1, scatter)[0])
 
 
 def group_mean_sd(table: Table, cols, ok, group, n_groups: int, scatter=None) -> np.ndarray:
     """`position_mean_sd` of each of `n_groups` groups of rows (the units of a batch file):
     `group` (rows read,) the group of each row read (`ok` marks them in the table);
-    `scatter` None (one row per position) or (group of each row, each row less its
-    position's mean, group of each position, rows per position). (n_groups,), NaN where
-    a group's file tells nothing."""
-    out = np.full(n_groups, np.nan)
+    `scatter` None (one row per position) or (each row read less its position's mean,
+    group of each position, rows per position). (n_groups,), NaN where a group's file
+    tells nothing."""
     sd_col = cols[0][:-1] + "sd"  # acc_x -> acc_sd, x -> sd
     if table.has(sd_col, "samples"):
         sd, n = table.numeric([sd_col, "samples"], empty_as_nan=True)[ok].T
         good = np.isfinite(sd) & (sd > 0) & np.isfinite(n) & (n >= 2)
-        med = _group_median(sd[good] / np.sqrt(np.where(good, n, 1.0)[good]), group[good], n_groups)
-        return np.where(np.bincount(group[good], minlength=n_groups) > 0, med, np.nan)
+        return _group_median(sd[good] / np.sqrt(n[good]), group[good], n_groups)
     if scatter is None:
-        return out
-    row_group, sc, pos_group, counts = scatter
-    rows = np.bincount(row_group, minlength=n_groups)
-    positions = np.bincount(pos_group, minlength=n_groups)
+        return np.full(n_groups, np.nan)
+    dev, pos_group, counts = scatter
     several = np.bincount(pos_group, weights=counts >= 2, minlength=n_groups) > 0
-    ss = np.stack([np.bincount(row_group, weights=sc[:, j] ** 2, minlength=n_groups) for j in range(sc.shape[1])], 1)
-    dof = rows - positions
+    ss = np.stack([np.bincount(group, weights=dev[:, j] ** 2, minlength=n_groups) for j in range(dev.shape[1])], 1)
+    dof = np.bincount(group, minlength=n_groups) - np.bincount(pos_group, minlength=n_groups)
     with np.errstate(invalid="ignore", divide="ignore"):
         sd = np.sqrt(ss.max(axis=1) / dof) / np.sqrt(_group_median(counts.astype(float), pos_group, n_groups))
     return np.where(several & (dof > 0) & np.isfinite(sd) & (sd > 0), sd, np.nan)
