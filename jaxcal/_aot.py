@@ -138,11 +138,14 @@ def _load(exe):
 def _give_up(exe) -> None:
     """No executable file for this program from now on: the export path serves it."""
     _LOADED.pop(exe, None)
-    for f, keep in ((exe, False), (exe + ".failed", True)):
-        try:
-            os.remove(f) if not keep else _write(os.path.dirname(exe), os.path.basename(f), b"")
-        except OSError:
-            pass
+    try:
+        os.remove(exe)
+    except OSError:  # not there (never written), or not ours to remove
+        pass
+    try:
+        _write(os.path.dirname(exe), os.path.basename(exe) + ".failed", b"")
+    except OSError:
+        pass
 
 
 #: JAX's persistent-cache hits, counted by a `jax.monitoring` listener (`_compile_and_keep`).
