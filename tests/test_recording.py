@@ -19,9 +19,10 @@ from jaxcal.device import adis16405 as adis
 from jaxcal.core import model
 from jaxcal.device.bridges import Batch, StreamBridge
 from jaxcal.sim.emulator import Emulator, make_session
+from jaxcal.device.positions import LEGACY_POSITION_COLUMNS, captured_positions, write_positions
 from jaxcal.device.recording import (POSITION_COLUMNS, RECORD_COLUMNS, Stillness, capture, coverage, find_still_intervals,
                               format_coverage, format_rows, parse_protocol, protocol_steps, window_sd)
-from jaxcal.sim.simulator import protocol_rotations
+from jaxcal.sim.simulator import DATASHEET, protocol_rotations
 
 
 # --- record ------------------------------------------------------------------------------
@@ -222,6 +223,12 @@ def test_capture_then_calibrate_recovers_the_emulator_truth(run_cli, tmp_path):
     idx = np.rint(pos[:, 1] * s.rate).astype(int)
     assert (s.position[idx] == pos[:, 0]).all() and (s.position[idx + 99] == pos[:, 0]).all()
     assert (pos[:, 3] == 100).all()
+    # acc_sd and mag_sd: the largest axis's sample sd of the 100 samples averaged
+    sds = table.numeric(["acc_sd", "mag_sd"])
+    for k in (0, 17, 35):
+        window = adis.decode_burst(s.words()[idx[k]:idx[k] + 100])
+        assert sds[k, 0] == pytest.approx(window.acc.std(axis=0, ddof=1).max(), rel=1e-12)
+        assert sds[k, 1] == pytest.approx(window.mag.std(axis=0, ddof=1).max(), rel=1e-12)
     for sensor, ref in (("acc", 1000.0), ("mag", s.reference["mag"])):
         positions = jaxcal.read_positions(out, sensor)
         assert len(positions.xyz) == 36
@@ -268,6 +275,32 @@ def test_capture_resumes_after_the_port_vanished(run_cli, tmp_path):
     with Emulator("stream", rest) as emu3:
         code, stdout, _ = _capture(run_cli, emu3, out, "--resume", protocol="paper-mag")
     assert code == 0 and "all 21 positions are captured" in stdout
+
+
+def test_capture_resumes_a_file_written_before_mag_sd(tmp_path):
+    """A positions file begun before the `mag_sd` column existed goes on in its own columns:
+    a row never has more cells than its header."""
+    out = tmp_path / "p.csv"
+    old = [{**{c: 1.0 for c in LEGACY_POSITION_COLUMNS}, "position": k, "samples": 50} for k in range(7)]
+    write_positions(out, old, LEGACY_POSITION_COLUMNS)
+    said = []
+    rest = session(protocol="9", hold=400, move=20, seed=2, start_position=7)
+    with Emulator("stream", rest, rate=adis.FULL_RATE_HZ) as emu:
+        with StreamBridge(emu.path) as br:
+            res = capture(br, out, protocol="9", samples=50, resume=True, auto=True, say=said.append)
+    assert res.done == 9 and res.new == 2
+    table = jaxcal.files.io.read_table(out)
+    assert tuple(table.header) == LEGACY_POSITION_COLUMNS and "mag_sd" not in table.header
+    assert table.numeric(["position"])[:, 0].tolist() == list(range(9))
+    got = jaxcal.read_positions(out, "acc")
+    assert np.abs(got.xyz[8] - rest.acc[rest.position == 8].mean(axis=0)).max() < 5.0
+
+
+def test_capture_refuses_to_resume_a_file_it_did_not_write(tmp_path):
+    out = tmp_path / "p.csv"
+    out.write_text("position,acc_x,acc_y,acc_z\n0,1,2,3\n")
+    with pytest.raises(jaxcal.InputError, match="not a positions file written by jaxcal capture"):
+        captured_positions(out, "9", resume=True, say=lambda s: None)
 
 
 def test_capture_over_usb_iss(run_cli, tmp_path):
@@ -381,6 +414,13 @@ def test_segment_then_calibrate(run_cli, tmp_path):
     result = jaxcal.calibrate(jaxcal.read_positions(out, "acc").xyz, 1000.0)
     est, truth = model.to_dict(result.params), model.to_dict(s.truth["acc"])
     assert all(abs(est[k] - truth[k]) <= 5 * result.crb_sd[k] for k in est), (est, truth)
+    # a full-sensor file tells the noise within its positions for both sensors (`mag_sd` too)
+    assert tuple(jaxcal.files.io.read_table(out).header) == POSITION_COLUMNS
+    samples = np.median(jaxcal.files.io.read_table(out).numeric(["samples"])[:, 0])
+    for sensor in ("acc", "mag"):
+        # the largest of three axes' sample sds, over √samples: a little above noise / √samples
+        expect = DATASHEET[sensor]["noise_sd"] / np.sqrt(samples)
+        assert 0.95 < jaxcal.read_positions(out, sensor).mean_sd / expect < 1.3, sensor
 
 
 def test_segment_with_nothing_still(run_cli, tmp_path):

@@ -3,8 +3,10 @@ capture (`jaxcal capture`) and segmentation of a recording (`jaxcal segment`).
 
 **Positions file**: `POSITION_COLUMNS`, one row per static position: its `position` index,
 the mean acc (mg), mag (mG), gyro (°/s) and temperature, the number of samples averaged,
-the largest per-axis sample sd of acc and gyro, and the time span.
-`jaxcal.files.io.read_positions` reads it.
+the largest per-axis sample sd of acc and gyro, the time span, and the largest per-axis
+sample sd of mag (`mag_sd`, last: files written before it existed end at `t_end`, and a
+capture resumed over one keeps writing its columns, `LEGACY_POSITION_COLUMNS`).
+`jaxcal.files.io.read_positions` reads it (by column name).
 
 **Coverage** (the paper's rule: >= 3 positions per quadrant per axis) is counted by
 `jaxcal.core.diagnostics.coverage`, the same count `jaxcal calibrate` checks afterwards, on the
@@ -31,7 +33,9 @@ from ._files import _check_out_dir, _ctrl_c_after, _fsync
 from .stillness import Stillness, still_windows
 
 POSITION_COLUMNS = ("position", "acc_x", "acc_y", "acc_z", "mag_x", "mag_y", "mag_z", "gyro_x", "gyro_y",
-                    "gyro_z", "temp_c", "samples", "acc_sd", "gyro_sd", "t_start", "t_end")
+                    "gyro_z", "temp_c", "samples", "acc_sd", "gyro_sd", "t_start", "t_end", "mag_sd")
+#: The positions file as jaxcal wrote it before `mag_sd` (a capture resumed over one keeps it).
+LEGACY_POSITION_COLUMNS = POSITION_COLUMNS[:-1]
 
 
 # --- protocols ---------------------------------------------------------------------------
@@ -98,7 +102,7 @@ def _position_row(index: int, t, gyro, acc, mag, temp) -> dict:
             **{f"gyro_{a}": v for a, v in zip("xyz", gyro.mean(axis=0))},
             "temp_c": float(np.mean(temp)), "samples": len(acc),
             "acc_sd": float(acc.std(axis=0, ddof=1).max()), "gyro_sd": float(gyro.std(axis=0, ddof=1).max()),
-            "t_start": float(t[0]), "t_end": float(t[-1])}
+            "t_start": float(t[0]), "t_end": float(t[-1]), "mag_sd": float(mag.std(axis=0, ddof=1).max())}
 
 
 def _format_position(row: dict, columns=POSITION_COLUMNS) -> str:
@@ -115,8 +119,9 @@ def write_positions(path, rows: list[dict], columns=POSITION_COLUMNS) -> None:
 
 
 def _existing_positions(path, total: int, say) -> list[dict]:
-    """Rows of a positions file written by an earlier capture; an incomplete last line
-    (the session died while writing it) is cut off."""
+    """Rows of a positions file written by an earlier capture (`POSITION_COLUMNS`, or
+    `LEGACY_POSITION_COLUMNS`); an incomplete last line (the session died while writing it)
+    is cut off."""
     with open(path, newline="") as f:
         text = f.read()
     if not text.strip():
@@ -128,7 +133,8 @@ def _existing_positions(path, total: int, say) -> list[dict]:
         say(f"{path}: dropped an incomplete last line (the previous session stopped while writing it)")
         text = text[:cut]
     lines = list(csv.reader(text.splitlines()))
-    if not lines or tuple(h.strip() for h in lines[0]) != POSITION_COLUMNS:
+    columns = tuple(h.strip() for h in lines[0]) if lines else ()
+    if columns not in (POSITION_COLUMNS, LEGACY_POSITION_COLUMNS):
         raise InputError(f"{path}: not a positions file written by jaxcal capture (header "
                          f"{','.join(lines[0]) if lines else '(none)'}); choose another --out")
     rows = []
@@ -136,7 +142,7 @@ def _existing_positions(path, total: int, say) -> list[dict]:
         if not cells:
             continue
         try:
-            row = {c: float(v) for c, v in zip(POSITION_COLUMNS, cells, strict=True)}
+            row = {c: float(v) for c, v in zip(columns, cells, strict=True)}
         except ValueError:
             raise InputError(f"{path}: line {k} is not a complete positions row; fix or delete it, then --resume") from None
         if not 0 <= row["position"] < total:
@@ -252,9 +258,11 @@ def capture(bridge, out, *, protocol, samples: int = 100, resume: bool = False, 
         say(f"all {total} positions are captured in {out}")
         return res
     mode = "a" if existing else "w"
+    # A file begun before `mag_sd` existed goes on in its own columns (a row must match its header).
+    columns = tuple(existing[0]) if existing else POSITION_COLUMNS
     with open(out, mode, newline="") as f:
         if not existing:
-            f.write(",".join(POSITION_COLUMNS) + "\n")
+            f.write(",".join(columns) + "\n")
             _fsync(f)
         first = True
         carry = _empty_samples()
@@ -285,7 +293,7 @@ def capture(bridge, out, *, protocol, samples: int = 100, resume: bool = False, 
                     say(f"{e}; try again")
             row = _position_row(k, *window)
             with _ctrl_c_after():  # written and counted, or neither
-                f.write(_format_position(row))
+                f.write(_format_position(row, columns))
                 _fsync(f)
                 res.done += 1
                 res.new += 1

@@ -14,7 +14,7 @@ this layer, in `jaxcal.apps.segmentation`.
 
 **Output**: one row per interval of at least `min_samples` samples (after trimming): the
 `POSITION_COLUMNS` for a recording with gyro, acc and mag; otherwise those of the sensors
-present, plus `mag_sd` when there is a magnetometer.
+present (each with its `<sensor>_sd`).
 """
 
 from __future__ import annotations
@@ -88,8 +88,7 @@ def position_columns(sensors) -> tuple[str, ...]:
 
     if set(sensors) == set(SENSORS):
         return POSITION_COLUMNS
-    cols = tuple(c for c in POSITION_COLUMNS if c.split("_")[0] not in SENSORS or c.split("_")[0] in sensors)
-    return cols + (("mag_sd",) if "mag" in sensors else ())
+    return tuple(c for c in POSITION_COLUMNS if c.split("_")[0] not in SENSORS or c.split("_")[0] in sensors)
 
 
 @dataclasses.dataclass
