@@ -16,6 +16,12 @@ a hash of jaxcal's own source, so any change of code or versions misses the cach
   executable is compiled for the CPU's instruction set). Only for programs without custom
   calls: a LAPACK call needs the set-up that only the export path does.
 
+Loading an executable takes ≈ 0.45 s (it grows with the program) and releases the GIL, so
+the CLI starts loading the one a command used last (`prefetch`, named in `last/NAME`) in a
+thread as soon as jax is imported, while the main thread imports the rest and reads the
+input; the call that needs it waits for that load. A command whose program differs this
+time (another shape, other settings) loads its own as before.
+
 Only active when the CLI has switched the compilation cache on
 (`_config.enable_compilation_cache`); the library path is plain `jax.jit`.
 """
@@ -29,17 +35,20 @@ import pickle
 import platform
 import re
 import tempfile
+import threading
 
 import jax
 
 _DIR: str | None = None
 _EXE_DIR: str | None = None
+_LAST_DIR: str | None = None
 
 
 def activate(cache_dir: str | None) -> None:
-    global _DIR, _EXE_DIR
+    global _DIR, _EXE_DIR, _LAST_DIR
     _DIR = None if cache_dir is None else os.path.join(cache_dir, "exported")
     _EXE_DIR = None if cache_dir is None else os.path.join(cache_dir, "executables")
+    _LAST_DIR = None if cache_dir is None else os.path.join(cache_dir, "last")
 
 
 def active() -> bool:
@@ -95,7 +104,9 @@ def call(name: str, jitted, args: tuple, static=()):
     exe = os.path.join(_EXE_DIR, f"{key}-{_cpu()}.xla")
     if os.path.exists(exe):
         try:
-            return jax.block_until_ready(_load(exe)(*args))  # errors surface here, not later
+            out = jax.block_until_ready(_load(exe)(*args))  # errors surface here, not later
+            _remember(name, exe)
+            return out
         except Exception:  # noqa: BLE001 — unreadable or damaged: set aside, and the export path below
             _give_up(exe)
     path = os.path.join(_DIR, key + ".jaxexport")
@@ -115,7 +126,7 @@ def call(name: str, jitted, args: tuple, static=()):
             _write(_DIR, key + ".jaxexport", exp.serialize())
         if "custom_call" in exp.mlir_module() or os.path.exists(exe + ".failed"):
             return exp.call(*args)
-        return _compile_and_keep(exp, args, exe)
+        return _compile_and_keep(exp, args, exe, name)
     except Exception:  # noqa: BLE001 — the cache is an optimisation; never fail a calibration for it
         return jitted(*args)
 
@@ -123,9 +134,56 @@ def call(name: str, jitted, args: tuple, static=()):
 #: Executables loaded in this process, by file (loading one takes ≈ 0.5 s: `jaxcal segment`
 #: calibrates the same shape many times).
 _LOADED: dict = {}
+#: Loads that `prefetch` started, by file.
+_LOADING: dict = {}
 
 
-def _load(exe):
+def prefetch(name: str, cache_dir: str | None) -> None:
+    """Start loading, in a thread, the executable that program `name` used last in
+    `cache_dir` (if any): the CLI calls it before it imports the rest. The thread is not a
+    daemon (the interpreter waits for it at exit: a load is not cut off inside XLA); a load
+    that fails leaves nothing, and the call that needs the file loads it itself."""
+    if cache_dir is None:
+        return
+    try:
+        with open(os.path.join(cache_dir, "last", name)) as f:
+            exe = os.path.join(cache_dir, "executables", f.read().strip())
+    except OSError:
+        return
+    if exe in _LOADED or exe in _LOADING or not os.path.isfile(exe):
+        return
+    t = threading.Thread(target=_load_quietly, args=(exe,), name=f"jaxcal-prefetch-{name}")
+    _LOADING[exe] = t
+    t.start()
+
+
+def _load_quietly(exe) -> None:
+    try:
+        _load(exe, prefetched=True)
+    except Exception:  # noqa: BLE001 — `call` loads it again, and sets it aside if it fails there too
+        pass
+
+
+def _remember(name, exe) -> None:
+    """`last/name` names `exe` (written only when it changes)."""
+    if _LAST_DIR is None:
+        return
+    path, base = os.path.join(_LAST_DIR, name), os.path.basename(exe)
+    try:
+        with open(path) as f:
+            if f.read() == base:
+                return
+    except OSError:
+        pass
+    try:
+        _write(_LAST_DIR, name, base.encode())
+    except OSError:
+        pass
+
+
+def _load(exe, prefetched=False):
+    if not prefetched and exe in _LOADING:
+        _LOADING.pop(exe).join()
     if exe not in _LOADED:
         from jax.experimental import serialize_executable
 
@@ -162,7 +220,7 @@ def _listen() -> None:
     jax.monitoring.register_event_listener(_count_hit)
 
 
-def _compile_and_keep(exp, args, exe):
+def _compile_and_keep(exp, args, exe, name):
     """Compile the exported program, keep its executable in `exe`, and run it.
 
     What jaxlib 0.10 serializes whole (found by trying): an executable compiled afresh and
@@ -195,6 +253,7 @@ def _compile_and_keep(exp, args, exe):
             if not same:
                 raise ValueError("the loaded executable gives other numbers")
             _write(_EXE_DIR, os.path.basename(exe), blob)
+            _remember(name, exe)
         except Exception:  # noqa: BLE001 — not loadable, or not the same: the export path
             _give_up(exe)
     return out

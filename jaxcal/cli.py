@@ -11,6 +11,7 @@ that closes stdout early (`| head`) ends it quietly with 0.
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import os
 import re
@@ -43,7 +44,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
                            formatter_class=getattr(mod, "FORMATTER", argparse.HelpFormatter))
         if command in (None, name):
             mod.add_arguments(p)
-        p.set_defaults(_run=mod.run, _uses_jax=getattr(mod, "USES_JAX", True))
+        p.set_defaults(_run=mod.run, _uses_jax=getattr(mod, "USES_JAX", True),
+                       _quick_exit=getattr(mod, "QUICK_EXIT", False))
     return parser
 
 
@@ -64,10 +66,49 @@ def _glue_axis_values(argv: list[str]) -> list[str]:
     return out
 
 
+def _prefetch(command: str) -> None:
+    """Start loading the compiled programs the command ran last (`jaxcal._aot.prefetch`)
+    before the parser's imports: loading one takes ≈ 0.45 s and runs beside them."""
+    programs = getattr(importlib.import_module(f"jaxcal._cli.{command}"), "PROGRAMS", ())
+    if programs:
+        from . import _aot
+        from ._config import cache_dir
+
+        for name in programs:
+            _aot.prefetch(name, cache_dir())
+
+
+#: Set by `main` when the command that ran allows `entry` to end the process at once.
+_QUICK_EXIT = [False]
+
+
+def entry() -> None:
+    """The `jaxcal` program (the console script and `python -m jaxcal`): `main`, then exit.
+
+    A command that sets `QUICK_EXIT` (it has written and closed its outputs when `run`
+    returns) ends with `os._exit` once stdout/stderr are flushed and the atexit handlers
+    have run: tearing down JAX's backend, its loaded programs and the modules takes
+    0.2–0.4 s at exit, longer than a warm calibration's own work, and keeps nothing.
+    Called in-process (`main`), nothing changes."""
+    code = main()
+    if _QUICK_EXIT[0]:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        except BrokenPipeError:
+            code = _reader_went_away()
+        atexit._run_exitfuncs()
+        os._exit(code)
+    sys.exit(code)
+
+
 def main(argv=None) -> int:
     argv = _glue_axis_values(list(sys.argv[1:] if argv is None else argv))
     command = next((a for a in argv if not a.startswith("-")), None)
+    if command in COMMANDS and not {"-h", "--help"} & set(argv):
+        _prefetch(command)
     args = build_parser(command if command in COMMANDS else None).parse_args(argv)
+    _QUICK_EXIT[0] = args._quick_exit
     if args._uses_jax:  # record and segment load no JAX at all (issue 16)
         from ._config import enable_compilation_cache
 
@@ -102,4 +143,4 @@ def _reader_went_away() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -134,6 +134,50 @@ def test_a_program_with_a_lapack_call_keeps_no_executable(cache):
     np.testing.assert_array_equal(np.asarray(first[0]), np.asarray(second[0]))
 
 
+def test_prefetch_loads_the_last_executable_in_a_thread_and_the_call_uses_it(cache, monkeypatch):
+    x, y = jnp.arange(6.0).reshape(2, 3), jnp.ones(3)
+    first = _aot.call("demo", _program([], 2.25), (x, y))
+    (exe,) = list((cache.parent / "executables").iterdir())
+    assert (cache.parent / "last" / "demo").read_text() == exe.name
+    monkeypatch.setattr(_aot, "_LOADED", {})  # as in a new process
+    monkeypatch.setattr(_aot, "_LOADING", {})
+    _aot.prefetch("demo", str(cache.parent))
+    (thread,) = _aot._LOADING.values()
+    thread.join()
+    assert list(_aot._LOADED) == [str(exe)]
+    loaded = _aot._LOADED[str(exe)]
+    traces = []
+    second = _aot.call("demo", _program(traces, 2.25), (x, y))
+    assert traces == [] and _aot._LOADING == {} and _aot._LOADED[str(exe)] is loaded
+    for a, b in zip(first, second):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_prefetch_of_a_damaged_executable_leaves_the_call_to_set_it_aside(cache, monkeypatch):
+    x, y = jnp.ones((2, 3)), jnp.arange(3.0)
+    _aot.call("demo", _program([], 2.5), (x, y))
+    (exe,) = list((cache.parent / "executables").iterdir())
+    exe.write_bytes(b"not an executable")
+    monkeypatch.setattr(_aot, "_LOADED", {})
+    monkeypatch.setattr(_aot, "_LOADING", {})
+    _aot.prefetch("demo", str(cache.parent))
+    for t in list(_aot._LOADING.values()):
+        t.join()
+    assert _aot._LOADED == {}
+    out = _aot.call("demo", _program([], 2.5), (x, y))
+    np.testing.assert_allclose(np.asarray(out[1]), 3.0)
+    assert sorted(p.name for p in exe.parent.iterdir()) == [exe.name + ".failed"]
+    _aot.prefetch("demo", str(cache.parent))  # the file is gone: nothing to start
+    assert _aot._LOADING == {}
+
+
+def test_prefetch_without_a_record_or_cache_starts_nothing(tmp_path, monkeypatch):
+    monkeypatch.setattr(_aot, "_LOADING", {})
+    _aot.prefetch("demo", str(tmp_path))
+    _aot.prefetch("demo", None)
+    assert _aot._LOADING == {}
+
+
 def test_a_warm_cli_calibrate_loads_neither_optimistix_nor_scipy(tmp_path):
     # The start-up design (issue 13), as an event: the second `jaxcal calibrate` runs the
     # kept executable, so it imports no optimistix or lineax (solver classes are loaded
@@ -149,7 +193,11 @@ def test_a_warm_cli_calibrate_loads_neither_optimistix_nor_scipy(tmp_path):
     csv = tmp_path / "acc.csv"
     write_csv(csv, {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
     env = dict(os.environ, JAXCAL_CACHE_DIR=str(tmp_path / "cache"))
-    probe = ("import sys, jaxcal.cli as c; code = c.main(sys.argv[1:]); "
+    # ... and the executable was loaded by the prefetch thread, started before the imports.
+    probe = ("import sys, jaxcal._aot as a; done = []; f = a._load_quietly; "
+             "a._load_quietly = lambda e: (f(e), done.append(e in a._LOADED)); "
+             "import jaxcal.cli as c; code = c.main(sys.argv[1:]); "
+             "print('prefetched', done, file=sys.stderr); "
              "print(sorted(m for m in ('optimistix', 'lineax', 'scipy') if m in sys.modules), file=sys.stderr); "
              "sys.exit(code)")
     cmd = [sys.executable, "-c", probe, "calibrate", str(csv), "--reference", "1000"]
@@ -158,4 +206,38 @@ def test_a_warm_cli_calibrate_loads_neither_optimistix_nor_scipy(tmp_path):
         assert r.returncode == 0, r.stderr
     assert "optimistix" in runs[0].stderr.splitlines()[-1]  # the first traced the solve
     assert runs[1].stderr.splitlines()[-1] == "[]", runs[1].stderr
+    assert runs[0].stderr.splitlines()[-2] == "prefetched []"  # nothing to load the first time
+    assert runs[1].stderr.splitlines()[-2] == "prefetched [True]", runs[1].stderr
     assert runs[0].stdout == runs[1].stdout
+
+
+def test_the_program_ends_calibrate_without_tearing_down_jax(tmp_path):
+    # `jaxcal.cli.entry` (the console script, `python -m jaxcal`) ends a QUICK_EXIT command
+    # with os._exit after flushing and running the atexit handlers: the JSON is whole, the
+    # exit code kept, an atexit handler runs, and the interpreter's own shutdown (which
+    # would wait for a non-daemon thread) does not happen.
+    import json
+    import subprocess
+    import sys
+
+    from jaxcal.sim import simulator
+    from jaxcal.files.io import write_csv
+
+    y = simulator.simulate(sensor="acc", seed=2).acc
+    csv = tmp_path / "acc.csv"
+    write_csv(csv, {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    env = dict(os.environ, JAXCAL_CACHE_DIR=str(tmp_path / "cache"))
+    probe = ("import atexit, sys, threading; import jaxcal.cli as c; "
+             "atexit.register(lambda: print('atexit ran', flush=True)); "
+             "t = threading.Thread(target=lambda e=threading.Event(): e.wait(120) or print('shutdown waited')); "
+             "t.start(); sys.argv = ['jaxcal'] + sys.argv[1:]; c.entry()")
+    out = tmp_path / "cal.json"
+    r = subprocess.run([sys.executable, "-c", probe, "calibrate", str(csv), "--reference", "1000", "--json", str(out)],
+                       env=env, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "atexit ran" in r.stdout and "shutdown waited" not in r.stdout
+    assert "36 positions, sensor acc" in r.stdout and "method lm: converged" in r.stdout  # flushed
+    assert json.loads(out.read_text())["converged"] is True
+    bad = subprocess.run([sys.executable, "-c", probe, "calibrate", str(tmp_path / "missing.csv"), "--reference",
+                          "1000"], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "missing.csv" in bad.stderr and "atexit ran" in bad.stdout

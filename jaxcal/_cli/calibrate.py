@@ -3,6 +3,12 @@ DESCRIPTION = """Calibrate one sensor from a positions CSV (x,y,z, or acc_*/mag_
 Prints a short summary; --json writes the calibration JSON (the shared contract plus
 diagnostics and crb_sd). Exit code 2 for data that cannot determine the parameters, 1 when
 the solve did not converge (the JSON is still written, with converged false)."""
+#: The exported programs this command runs (`jaxcal._aot`): the CLI starts loading the
+#: one it ran last while it imports the rest.
+PROGRAMS = ("calibrate",)
+#: Outputs are written and closed before `run` returns: the program may end without tearing
+#: down JAX (`jaxcal.cli.entry`).
+QUICK_EXIT = True
 
 
 def add_arguments(p):
