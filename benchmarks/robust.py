@@ -21,10 +21,12 @@ Printed:
 * clean units: max |robust − LM| / CRB sd over all parameters and units (goal ≤ 1e-6) and
   the fraction of positions flagged (goal ≤ 1 %).
 
-Both for the noise sd unknown (the robust fit's own scale, on its 9–12 degrees of freedom)
-and given (`calibrate(noise_sd=...)`, `--noise-sd`, or `calibrate(position_sd=...)`, which
-`jaxcal calibrate --robust` reads from the noise within a file's positions: the true sd of a
-position mean here).
+For the noise sd unknown (the robust fit's own scale, on its 9–12 degrees of freedom), given
+(`calibrate(noise_sd=...)`, `--noise-sd`: the true sd of a position mean), and measured
+within the positions as a `jaxcal capture` / `jaxcal segment` file tells it
+(`calibrate(position_sd=...)`, which `jaxcal calibrate --robust` reads from the file's
+`samples` and `mag_sd` columns: each position's largest per-axis sample sd of its 100
+samples over √100, the median over positions; drawn here from the sample sd's χ² law).
 """
 
 from __future__ import annotations
@@ -69,7 +71,13 @@ def make_units(n, seed):
         mask = np.zeros(len(y), bool)
         mask[idx] = True
         displaced.append(mask)
-    return np.array(truth), np.array(clean), np.array(bad), np.array(displaced), field.magnitude, pos_sd
+    # What a positions file's `samples` and `mag_sd` columns give (`io.position_mean_sd`):
+    # per position the largest of three axes' sample sds (99 degrees of freedom) over √100,
+    # the median over the 21 positions; per unit.
+    sample_sd = pos_sd * 10 * np.sqrt(rng.chisquare(99, size=(n, 21, 3)) / 99)
+    measured = np.median(sample_sd.max(axis=2), axis=1) / 10
+    return (np.array(truth), np.array(clean), np.array(bad), np.array(displaced), field.magnitude, pos_sd,
+            measured)
 
 
 def main():
@@ -80,18 +88,20 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-outliers", type=int, default=engines.Robust.max_outliers)
     a = ap.parse_args()
-    truth, clean, bad, displaced, ref, pos_sd = make_units(a.units, a.seed)
+    truth, clean, bad, displaced, ref, pos_sd, measured = make_units(a.units, a.seed)
     lm, rob = engines.LM(), engines.Robust(inner=engines.LM(), loss=a.loss, k=a.k,
                                                 max_outliers=a.max_outliers)
 
     def fitter(engine):
         return jax.jit(jax.vmap(lambda y: engines.solve(engine, y, ref).vector))
 
-    def fitter_known(engine):  # the noise sd given, as `calibrate(noise_sd=...)` / --noise-sd pass it
-        def one(y):
+    def fitter_known(engine, sd):  # the noise sd given, as `calibrate(noise_sd=...)` / --noise-sd pass it
+        def one(y, s):
             mask = jnp.ones(y.shape[0], bool)
-            return engine.run_kept(y, pb.compress(y, ref, mask), None, None, pos_sd)[0].vector
-        return jax.jit(jax.vmap(one))
+            return engine.run_kept(y, pb.compress(y, ref, mask), None, None, s)[0].vector
+        f = jax.jit(jax.vmap(one))
+        per_unit = jnp.broadcast_to(jnp.asarray(sd, float), (a.units,))
+        return lambda y: f(y, per_unit)
 
     @jax.jit
     @jax.vmap
@@ -101,9 +111,11 @@ def main():
     # The bound of the positions that were not displaced: what a fit that rejects the
     # outliers can reach (the displaced positions carry no information).
     crb = np.asarray(jax.jit(jax.vmap(lambda v, y, m: dg.crb_sd(v, y, ref, pos_sd, m)))(truth, clean, ~displaced))
-    fits = {"lm": fitter(lm), "robust": fitter(rob), "robust, noise sd given": fitter_known(rob)}
+    modes = ("robust", "robust, noise sd given", "robust, noise within the positions (file)")
+    fits = {"lm": fitter(lm), modes[0]: fitter(rob), modes[1]: fitter_known(rob, pos_sd),
+            modes[2]: fitter_known(rob, measured)}
     for f in fits.values():  # warm-up (compile)
-        jax.block_until_ready(f(bad[:2]))
+        jax.block_until_ready(f(bad))
     res = {}
     for name, f in fits.items():
         for kind, y in (("clean", clean), ("displaced", bad)):
@@ -114,7 +126,9 @@ def main():
     lm_in = within(res["lm", "displaced"][0])
     print(f"{a.units} units, 21 positions, 1–3 displaced by 10–50 sd; robust = {rob.label}")
     print(f"displaced: LM within 3 CRB sd of the truth in {lm_in.mean():.1%} of units")
-    for name in ("robust", "robust, noise sd given"):
+    print(f"noise sd of a position mean {pos_sd:.4f} mG; measured within the positions: median "
+          f"{np.median(measured):.4f}, range {measured.min():.4f}–{measured.max():.4f}")
+    for name in modes:
         rob_in = within(res[name, "displaced"][0])
         print(f"{name}:")
         if (~lm_in).any():
