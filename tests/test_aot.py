@@ -4,7 +4,10 @@ numbers; a damaged file is set aside or exported afresh and replaced."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -178,21 +181,23 @@ def test_prefetch_without_a_record_or_cache_starts_nothing(tmp_path, monkeypatch
     assert _aot._LOADING == {}
 
 
+def _acc_file(tmp_path, seed):
+    """A simulated accelerometer positions file and an environment with a cache of its own."""
+    from jaxcal.files.io import write_csv
+    from jaxcal.sim import simulator
+
+    y = simulator.simulate(sensor="acc", seed=seed).acc
+    csv = tmp_path / "acc.csv"
+    write_csv(csv, {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
+    return csv, dict(os.environ, JAXCAL_CACHE_DIR=str(tmp_path / "cache"))
+
+
 def test_a_warm_cli_calibrate_loads_neither_optimistix_nor_scipy(tmp_path):
     # The start-up design (issue 13), as an event: the second `jaxcal calibrate` runs the
     # kept executable, so it imports no optimistix or lineax (solver classes are loaded
     # when a solve is traced) and no scipy (LAPACK's set-up, which only the export path
     # needs). benchmarks/cli_startup.py measures what this buys.
-    import subprocess
-    import sys
-
-    from jaxcal.sim import simulator
-    from jaxcal.files.io import write_csv
-
-    y = simulator.simulate(sensor="acc", seed=1).acc
-    csv = tmp_path / "acc.csv"
-    write_csv(csv, {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
-    env = dict(os.environ, JAXCAL_CACHE_DIR=str(tmp_path / "cache"))
+    csv, env = _acc_file(tmp_path, seed=1)
     # ... and the executable was loaded by the prefetch thread, started before the imports.
     probe = ("import sys, jaxcal._aot as a; done = []; f = a._load_quietly; "
              "a._load_quietly = lambda e: (f(e), done.append(e in a._LOADED)); "
@@ -216,17 +221,7 @@ def test_the_program_ends_calibrate_without_tearing_down_jax(tmp_path):
     # with os._exit after flushing and running the atexit handlers: the JSON is whole, the
     # exit code kept, an atexit handler runs, and the interpreter's own shutdown (which
     # would wait for a non-daemon thread) does not happen.
-    import json
-    import subprocess
-    import sys
-
-    from jaxcal.sim import simulator
-    from jaxcal.files.io import write_csv
-
-    y = simulator.simulate(sensor="acc", seed=2).acc
-    csv = tmp_path / "acc.csv"
-    write_csv(csv, {"acc_x": y[:, 0], "acc_y": y[:, 1], "acc_z": y[:, 2]})
-    env = dict(os.environ, JAXCAL_CACHE_DIR=str(tmp_path / "cache"))
+    csv, env = _acc_file(tmp_path, seed=2)
     probe = ("import atexit, sys, threading; import jaxcal.cli as c; "
              "atexit.register(lambda: print('atexit ran', flush=True)); "
              "t = threading.Thread(target=lambda e=threading.Event(): e.wait(120) or print('shutdown waited')); "
