@@ -1,7 +1,11 @@
 """The `jaxcal` command line. Each subcommand lives in `jaxcal/_cli/<name>.py` with
 `HELP`, `add_arguments(parser)` and `run(args)`. Only the command being run builds its
 arguments (a command's options may come from the engine registry, which loads JAX), and
-heavy imports happen inside `run`, so `--help` and the recorder start fast.
+heavy imports happen inside `run`, so `--help` and the recorder start fast. Optional
+module attributes: `DESCRIPTION`, `FORMATTER`, `USES_JAX = False` (no compilation cache,
+no JAX), `PROGRAMS` (the `jaxcal._aot` programs it runs: the one run last starts loading in
+a thread before the parser's imports) and `QUICK_EXIT = True` (its outputs are closed when
+`run` returns, so `entry` may end the process without JAX's teardown).
 
 Bad input ends with a one-line message on stderr and exit code 2 (no traceback);
 `JAXCAL_DEBUG=1` shows the traceback. `KeyboardInterrupt` ends with exit code 130; a reader
