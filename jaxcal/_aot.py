@@ -44,11 +44,14 @@ _EXE_DIR: str | None = None
 _LAST_DIR: str | None = None
 
 
+def _dirs(cache_dir: str | None) -> tuple:
+    """(exported, executables, last) directories under `cache_dir` (Nones without one)."""
+    return tuple(None if cache_dir is None else os.path.join(cache_dir, d) for d in ("exported", "executables", "last"))
+
+
 def activate(cache_dir: str | None) -> None:
     global _DIR, _EXE_DIR, _LAST_DIR
-    _DIR = None if cache_dir is None else os.path.join(cache_dir, "exported")
-    _EXE_DIR = None if cache_dir is None else os.path.join(cache_dir, "executables")
-    _LAST_DIR = None if cache_dir is None else os.path.join(cache_dir, "last")
+    _DIR, _EXE_DIR, _LAST_DIR = _dirs(cache_dir)
 
 
 def active() -> bool:
@@ -145,9 +148,10 @@ def prefetch(name: str, cache_dir: str | None) -> None:
     that fails leaves nothing, and the call that needs the file loads it itself."""
     if cache_dir is None:
         return
+    _, exe_dir, last_dir = _dirs(cache_dir)
     try:
-        with open(os.path.join(cache_dir, "last", name)) as f:
-            exe = os.path.join(cache_dir, "executables", f.read().strip())
+        with open(os.path.join(last_dir, name)) as f:
+            exe = os.path.join(exe_dir, f.read().strip())
     except OSError:
         return
     if exe in _LOADED or exe in _LOADING or not os.path.isfile(exe):

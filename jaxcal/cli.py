@@ -78,8 +78,9 @@ def _prefetch(command: str) -> None:
         from . import _aot
         from ._config import cache_dir
 
+        d = cache_dir()
         for name in programs:
-            _aot.prefetch(name, cache_dir())
+            _aot.prefetch(name, d)
 
 
 #: Set by `main` when the command that ran allows `entry` to end the process at once.
