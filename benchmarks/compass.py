@@ -8,8 +8,12 @@ Prints, over the units and a grid of attitudes (every 22.5° of heading at pitch
 * the heading RMSE after the compass fit against the predicted heading sd (goal ≤ 1.10×);
 * the heading RMSE of the per-sensor (paper) calibration on the same data (goal ≥ 5× the
   compass fit's);
-* the batch fit's time against a loop of scipy `least_squares` on the same joint residuals
-  from the same start (the scipy loop does only the joint stage; the batch does all).
+* the batch fit's time against two loops of scipy `least_squares` on the same joint
+  residuals (jitted, the functions the batch fits) from the same start, the two-step
+  answer (so the loops do only the joint stage; the batch does every stage and its
+  report): with the residuals alone, as `least_squares(fun, x0)` is called (scipy's own
+  2-point Jacobian), and with the exact jitted Jacobian passed as `jac` (the strongest loop
+  we could write: the issue's goal, ≥ 100×, is not met against it).
 
     python benchmarks/compass.py [--units 200] [--scipy-units 20]
 """
@@ -114,21 +118,25 @@ def main(argv=None):
 
     th, args = unit_args(0)
     res_fn(th, args), jac_fn(th, args)  # warm-up
-    t_scipy, n_done = 0.0, 0
+    t_scipy = {"2-point": 0.0, "exact": 0.0}
+    worst = 0.0
     for u in range(n):
         th, args = unit_args(u)
-        t0 = time.perf_counter()
-        scipy.optimize.least_squares(lambda x: np.asarray(res_fn(jnp.asarray(x), args)), np.asarray(th),
-                                     jac=lambda x: np.asarray(jac_fn(jnp.asarray(x), args)), method="lm",
-                                     xtol=1e-10, ftol=1e-10)
-        t_scipy += time.perf_counter() - t0
-        n_done += 1
-    per_scipy = t_scipy / n_done
+        fun = lambda x: np.asarray(res_fn(jnp.asarray(x), args))
+        for kind in t_scipy:
+            jac = {"jac": lambda x: np.asarray(jac_fn(jnp.asarray(x), args))} if kind == "exact" else {}
+            t0 = time.perf_counter()
+            sol = scipy.optimize.least_squares(fun, np.asarray(th), method="lm", xtol=1e-10, ftol=1e-10, **jac)
+            t_scipy[kind] += time.perf_counter() - t0
+            worst = max(worst, float(np.max(np.abs(sol.x - res.theta[u]) / res.sd[u])))
     per_batch = t_batch / a.units
-    print(f"  batch fit (all stages): {t_batch:.2f} s for {a.units} units = {1e3 * per_batch:.2f} ms/unit "
+    print(f"  batch fit (all stages and the report): {t_batch:.2f} s for {a.units} units = {1e3 * per_batch:.2f} ms/unit "
           f"(first call, with compilation: {t_first:.1f} s)")
-    print(f"  scipy least_squares loop (joint stage only): {1e3 * per_scipy:.2f} ms/unit over {n_done} units")
-    print(f"  batch / scipy speed-up: {per_scipy / per_batch:.1f}x")
+    print(f"  scipy least_squares loops (joint stage only, {n} units; largest difference from the batch "
+          f"{worst:.1e} sd):")
+    for kind, label in (("2-point", "residuals only (scipy's 2-point Jacobian)"), ("exact", "exact jitted Jacobian")):
+        per = t_scipy[kind] / n
+        print(f"    {label + ':':44s} {1e3 * per:7.2f} ms/unit -> batch speed-up {per / per_batch:.1f}x")
 
 
 if __name__ == "__main__":

@@ -151,6 +151,67 @@ def test_predicted_heading_sd_is_reported(fit):
     assert fit.heading_sd_rows.shape == (fit.n_positions,)
 
 
+def _args_with_azimuths(fit, session):
+    """The final fit's residual arguments, with known azimuths on the second run's rows (so
+    that a position's six residuals are all used and correlated)."""
+    lay = cp.Layout(fit_body=True, fit_offset=True, n_runs=2)
+    c = fit.compass
+    runs = jnp.asarray(np.radians(fit.run_directions_deg))
+    th = cp.pack(c, runs, lay)
+    has_az = jnp.asarray(session.run == 1)
+    data = cp.Data(jnp.asarray(session.acc), jnp.asarray(session.mag), jnp.asarray(fit.run, jnp.int32),
+                   jnp.radians(jnp.asarray(session.yaw_deg)), has_az, jnp.asarray([NOISE["acc"], NOISE["mag"]]),
+                   jnp.asarray(math.radians(0.05)), jnp.asarray([0.0, 0.0]), jnp.asarray(cp.KINDS_ALL))
+    return th, c, lay, data
+
+
+def test_whitening_is_the_inverse_cholesky_factor_of_each_positions_covariance(fit, session):
+    th, c, lay, data = _args_with_azimuths(fit, session)
+    W = np.asarray(cp.whitening(th, c, lay, data))
+    import jax
+
+    var = np.repeat([NOISE["acc"] ** 2, NOISE["mag"] ** 2], 3)
+    runs = cp.unpack(th, c, lay)[1]
+    checked = 0
+    for i in (0, int(np.flatnonzero(session.run == 0)[0]), int(np.flatnonzero(session.run == 1)[0])):
+        f = lambda am: cp._row(c, runs, am[:3], am[3:], data.run[i], data.azimuth[i], data.has_azimuth[i], data.kinds)
+        J = np.asarray(jax.jacfwd(lambda am: f(am)[0])(jnp.concatenate([data.acc[i], data.mag[i]])))
+        use = np.asarray(f(jnp.concatenate([data.acc[i], data.mag[i]]))[1])
+        S = (J * var) @ J.T
+        S[5, 5] += math.radians(0.05) ** 2 * bool(data.has_azimuth[i])
+        k = np.flatnonzero(use)
+        np.testing.assert_allclose(W[i][np.ix_(k, k)], np.linalg.inv(np.linalg.cholesky(S[np.ix_(k, k)])), rtol=1e-9,
+                                   atol=1e-9 * np.abs(W[i]).max())
+        checked += len(k)
+    assert checked == 3 + 5 + 6  # a plain position, one in a run, one in a run with an azimuth
+
+
+def test_heading_sd_is_the_first_order_propagation_of_the_covariance(fit, session):
+    import jax
+
+    th, c, lay, data = _args_with_azimuths(fit, session)
+    lay0 = cp.Layout(fit_body=True, fit_offset=True)
+    th0 = th[:lay0.size]
+    cov = np.diag(np.linspace(1.0, 3.0, lay0.size) * 1e-6)
+    J = np.asarray(jax.jacfwd(lambda t: cm.attitude(cp.unpack(t, c, lay0)[0], data.acc, data.mag)[2])(th0))
+    want = np.sqrt(np.sum((J @ cov) * J, axis=1))
+    np.testing.assert_allclose(np.asarray(cp.heading_sd(th0, c, lay0, jnp.asarray(cov), data.acc, data.mag)), want,
+                               rtol=1e-10)
+
+
+@pytest.mark.slow  # a second compile of the fit, with another solver
+def test_the_stages_light_damping_reaches_the_same_optimum_in_fewer_steps(fit, session):
+    from jaxcal.apps.compass import STAGE_LAMBDA0, solver_of
+    from jaxcal.core.engines.lm_solver import LAMBDA0, LevenbergMarquardt
+
+    solver, name = solver_of("lm")
+    assert name == "lm" and solver.lambda0 == STAGE_LAMBDA0 < LAMBDA0
+    default = fit_compass(session.acc, session.mag, gravity=1000.0, field=session.field.magnitude, run=session.run,
+                          noise_sd=NOISE, solver=LevenbergMarquardt(rtol=solver.rtol, atol=solver.atol))
+    assert default.converged and default.steps > fit.steps
+    np.testing.assert_allclose(fit.theta, default.theta, atol=1e-7)
+
+
 def test_two_step_and_joint_on_the_same_data(fit, session, grid_truth):
     two = fit_compass(session.acc, session.mag, gravity=1000.0, field=session.field.magnitude, run=session.run,
                       noise_sd=NOISE, strategy="two-step")

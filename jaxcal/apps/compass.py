@@ -26,10 +26,12 @@ import numpy as np
 import optimistix as optx
 
 from ..core import compass as cm
+from ..core import compass_fit
 from ..core import compass_problem as cp
 from ..core import diagnostics as dg
 from ..core import engines, model
 from ..core import status as st
+from ..core.engines.lm_solver import LevenbergMarquardt
 from . import checks
 from ..errors import InputError
 from . import compass_setup as setup
@@ -51,6 +53,15 @@ GRID_HEADINGS = np.arange(16) * 22.5
 GRID_TILTS = [(p, r) for p in (-20.0, 0.0, 20.0) for r in (-20.0, 0.0, 20.0)]
 
 
+#: The first damping of jaxcal's LM in the compass stages (relative to diag JᵀJ; the
+#: engine's default is 1e-3). Each stage starts at the previous one's answer or at the
+#: per-sensor fits, close to its optimum, where the default's damping only slows the
+#: steps along the weakly determined directions: on benchmarks/compass.py (64 units) the
+#: joint stage took 3–9 steps (mean 4.6) with 1e-3 and 3–4 with this; the answers agree
+#: to 1e-9. A step that does not decrease the cost still raises the damping.
+STAGE_LAMBDA0 = 1e-6
+
+
 def solver_of(method):
     """The optimistix solver of the joint fit, and its name for the JSON, from `method`: None
     or `"lm"` (jaxcal's Levenberg–Marquardt), a least-squares engine (`LM()`, `GaussNewton()`,
@@ -65,15 +76,14 @@ def solver_of(method):
     if solver is None:
         raise ValueError(f"the compass fit needs a least-squares engine (lm, gn, dogleg, bfgs or Optimistix(solver)), "
                          f"not {engine.label}")
-    return (solver() if callable(solver) else solver), engine.name
+    solver = solver() if callable(solver) else solver
+    if isinstance(solver, LevenbergMarquardt):
+        solver = eqx.tree_at(lambda s: s.lambda0, solver, STAGE_LAMBDA0)
+    return solver, engine.name
 
 
-@eqx.filter_jit
-def least_squares(solver, theta0, args, max_steps):
-    """The one solver call (optimistix): (θ, converged, steps)."""
-    sol = optx.least_squares(cp.residuals, solver, theta0, args, max_steps=max_steps, throw=False)
-    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-    return sol.value, ok, sol.stats["num_steps"]
+#: The one solver call of a stage (optimistix): (θ, converged, steps).
+least_squares = eqx.filter_jit(compass_fit.least_squares)
 
 
 _whitening = eqx.filter_jit(cp.whitening)

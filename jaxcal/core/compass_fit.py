@@ -75,15 +75,21 @@ def _objective(theta, args):
     return 0.5 * jnp.sum(r * r)
 
 
+def least_squares(solver, theta0, args, max_steps):
+    """One stage's solver call (optimistix): (θ, converged, steps)."""
+    sol = optx.least_squares(cp.residuals, solver, theta0, args, max_steps=max_steps, throw=False)
+    ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
+    return sol.value, ok, sol.stats["num_steps"]
+
+
 def _optimum(solver, max_steps, layout, free, c0, runs0, data):
     """(θ*, converged, steps) of one stage, with the implicit-function derivative."""
 
     @jax.custom_jvp
     def optimum(c0, runs0, data):
         th0, args = _args(c0, runs0, data, layout, free)
-        sol = optx.least_squares(cp.residuals, solver, th0, args, max_steps=max_steps, throw=False)
-        ok = (sol.result == optx.RESULTS.successful) & jnp.all(jnp.isfinite(sol.value))
-        return jnp.where(free, sol.value, th0), ok, sol.stats["num_steps"]
+        theta, ok, steps = least_squares(solver, th0, args, max_steps)
+        return jnp.where(free, theta, th0), ok, steps
 
     @optimum.defjvp
     def _jvp(primals, tangents):

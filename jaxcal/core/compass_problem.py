@@ -30,6 +30,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import _linalg
 from . import compass as cm
 from . import model
 
@@ -180,14 +181,14 @@ def whitening(theta, template, layout: Layout, data: Data):
     var = jnp.concatenate([jnp.full(3, data.noise[0] ** 2), jnp.full(3, data.noise[1] ** 2)])
 
     def one(a, m, run, az, has_az):
-        f = lambda am: _row(c, runs, am[:3], am[3:], run, az, has_az, data.kinds)[0]
-        am = jnp.concatenate([a, m])
-        J = jax.jacfwd(f)(am)
-        use = _row(c, runs, a, m, run, az, has_az, data.kinds)[1]
+        f = lambda am: _row(c, runs, am[:3], am[3:], run, az, has_az, data.kinds)
+        J, use = jax.jacfwd(f, has_aux=True)(jnp.concatenate([a, m]))
         S = (J * var) @ J.T + jnp.diag(jnp.where(use, 0.0, 1.0).at[5].add(data.azimuth_sd**2 * has_az))
         D = use.astype(float)
         S = S * D[:, None] * D[None, :] + jnp.diag(1.0 - D)
-        return jnp.linalg.inv(jnp.linalg.cholesky(S))
+        # Written out (`_linalg`), not LAPACK: one call per position per unit was 2/3 of
+        # this function's time, and it runs at every stage's start.
+        return _linalg.solve_lower(_linalg.cholesky(S), jnp.eye(N_ROW, dtype=S.dtype))
 
     return jax.vmap(one)(data.acc, data.mag, data.run, data.azimuth, data.has_azimuth)
 
@@ -226,9 +227,22 @@ def covariance(theta, args):
 
 def heading_sd(theta, template, layout: Layout, cov, acc_raw, mag_raw):
     """Predicted sd (degrees) of the heading of readings (n, 3) from the parameters'
-    covariance `cov` (first order)."""
-    h = lambda t: cm.attitude(unpack(t, template, layout)[0], acc_raw, mag_raw)[2]
-    J = jax.jacfwd(h)(theta)
+    covariance `cov` (first order).
+
+    The heading's derivative in θ is taken as the chain rule's two factors: the body
+    vectors' (six per row, cheap: the SEMs and rotations) in every parameter, and the
+    heading's in those six numbers, so that the attitude's trigonometry sees six tangents
+    a row rather than one per parameter (half the time over the report's grid of 144
+    attitudes: 0.39 → 0.19 ms a unit)."""
+
+    def vectors(t):
+        c = unpack(t, template, layout)[0]
+        return jnp.concatenate(cm.body_vectors(c, acc_raw, mag_raw), axis=-1), jnp.degrees(c.heading_offset)
+
+    v = vectors(theta)[0]
+    Jv, Jo = jax.jacfwd(vectors)(theta)  # (n, 6, p), (p,)
+    Jh = jax.vmap(jax.jacfwd(lambda x: cm.tilt.attitude_vector(x[:3], x[3:])[2]))(v)  # (n, 6)
+    J = jnp.einsum("nk,nkp->np", Jh, Jv) + Jo
     return jnp.sqrt(jnp.sum((J @ cov) * J, axis=1))
 
 

@@ -51,6 +51,9 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
       ones of m): a stop away from an optimum is never called converged; it runs on to
       `max_steps`.
 
+    `lambda0` (default `LAMBDA0`): a start known to be close to the optimum can begin
+    nearly Gauss–Newton (the compass stages, `apps.compass.solver_of`).
+
     Why not `optx.LevenbergMarquardt`: at the optimum its trust region goes on rejecting
     steps whose gain is rounding noise, and its termination needs two accepted steps after
     the optimum is reached; under vmap every unit waits for the slowest, so it took 4–19
@@ -59,10 +62,12 @@ class LevenbergMarquardt(optx.AbstractLeastSquaresSolver):
     rtol: float
     atol: float
     norm: Callable = optx.max_norm
+    lambda0: float = LAMBDA0  # the first step's damping, relative to diag(JᵀJ)
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags):
         r, _ = fn(y, args)
-        return _LMState(r=r, f=jnp.sum(r * r), lam=jnp.asarray(LAMBDA0), nu=jnp.asarray(NU0), done=jnp.asarray(False))
+        return _LMState(r=r, f=jnp.sum(r * r), lam=jnp.asarray(self.lambda0), nu=jnp.asarray(NU0),
+                        done=jnp.asarray(False))
 
     def step(self, fn, y, args, options, state, tags):
         res = lambda u: fn(u, args)[0]
