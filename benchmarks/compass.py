@@ -70,10 +70,12 @@ def main(argv=None):
     t0 = time.perf_counter()
     res = fit_compass_batch(acc, mag, **kw)  # compiles for this shape, then runs
     t_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = fit_compass_batch(acc, mag, **kw)
-    jax.block_until_ready(res.theta)
-    t_batch = time.perf_counter() - t0
+    t_batch = math.inf
+    for _ in range(3):  # the fastest of three calls: the machine's load only ever adds time
+        t0 = time.perf_counter()
+        res = fit_compass_batch(acc, mag, **kw)
+        jax.block_until_ready(res.theta)
+        t_batch = min(t_batch, time.perf_counter() - t0)
 
     G = compass_report.grid_rotations()
     err_c, err_p = [], []
@@ -99,6 +101,9 @@ def main(argv=None):
 
     # scipy least_squares on the same joint residuals, from the same two-step start.
     two = fit_compass_batch(acc, mag, strategy="two-step", **kw)
+    joint_steps = res.steps - two.steps
+    print(f"  solver steps a unit: two-step stages mean {two.steps.mean():.1f} (max {two.steps.max()}), joint stage "
+          f"mean {joint_steps.mean():.1f} (max {joint_steps.max()})")
     lay = two.layout
     n = min(a.scipy_units, a.units)
     import equinox as eqx
@@ -130,7 +135,8 @@ def main(argv=None):
             t_scipy[kind] += time.perf_counter() - t0
             worst = max(worst, float(np.max(np.abs(sol.x - res.theta[u]) / res.sd[u])))
     per_batch = t_batch / a.units
-    print(f"  batch fit (all stages and the report): {t_batch:.2f} s for {a.units} units = {1e3 * per_batch:.2f} ms/unit "
+    print(f"  batch fit (all stages and the report, fastest of 3): {t_batch:.2f} s for {a.units} units = "
+          f"{1e3 * per_batch:.2f} ms/unit "
           f"(first call, with compilation: {t_first:.1f} s)")
     print(f"  scipy least_squares loops (joint stage only, {n} units; largest difference from the batch "
           f"{worst:.1e} sd):")
