@@ -56,9 +56,10 @@ GRID_TILTS = [(p, r) for p in (-20.0, 0.0, 20.0) for r in (-20.0, 0.0, 20.0)]
 #: The first damping of jaxcal's LM in the compass stages (relative to diag JᵀJ; the
 #: engine's default is 1e-3). Each stage starts at the previous one's answer or at the
 #: per-sensor fits, close to its optimum, where the default's damping only slows the
-#: steps along the weakly determined directions: on benchmarks/compass.py (64 units) the
-#: joint stage took 3–9 steps (mean 4.6) with 1e-3 and 3–4 with this; the answers agree
-#: to 1e-9. A step that does not decrease the cost still raises the damping.
+#: steps along the weakly determined directions: on benchmarks/compass.py's units the joint
+#: stage took 3–9 steps (mean 4.6, 64 units) with 1e-3, mean 3.1 (256 units; the benchmark
+#: prints it) with this, and the answers agree to 1e-9. A step that does not decrease the
+#: cost still raises the damping.
 STAGE_LAMBDA0 = 1e-6
 
 
