@@ -6,6 +6,7 @@ import math
 import os
 import warnings
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -168,8 +169,6 @@ def _args_with_azimuths(fit, session):
 def test_whitening_is_the_inverse_cholesky_factor_of_each_positions_covariance(fit, session):
     th, c, lay, data = _args_with_azimuths(fit, session)
     W = np.asarray(cp.whitening(th, c, lay, data))
-    import jax
-
     var = np.repeat([NOISE["acc"] ** 2, NOISE["mag"] ** 2], 3)
     runs = cp.unpack(th, c, lay)[1]
     checked = 0
@@ -187,8 +186,6 @@ def test_whitening_is_the_inverse_cholesky_factor_of_each_positions_covariance(f
 
 
 def test_heading_sd_is_the_first_order_propagation_of_the_covariance(fit, session):
-    import jax
-
     th, c, lay, data = _args_with_azimuths(fit, session)
     lay0 = cp.Layout(fit_body=True, fit_offset=True)
     th0 = th[:lay0.size]

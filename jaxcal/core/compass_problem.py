@@ -235,12 +235,12 @@ def heading_sd(theta, template, layout: Layout, cov, acc_raw, mag_raw):
     a row rather than one per parameter (half the time over the report's grid of 144
     attitudes: 0.39 → 0.19 ms a unit)."""
 
-    def vectors(t):
+    def vectors(t):  # ((body vectors, offset), body vectors): the value comes out with the Jacobian
         c = unpack(t, template, layout)[0]
-        return jnp.concatenate(cm.body_vectors(c, acc_raw, mag_raw), axis=-1), jnp.degrees(c.heading_offset)
+        v = jnp.concatenate(cm.body_vectors(c, acc_raw, mag_raw), axis=-1)
+        return (v, jnp.degrees(c.heading_offset)), v
 
-    v = vectors(theta)[0]
-    Jv, Jo = jax.jacfwd(vectors)(theta)  # (n, 6, p), (p,)
+    (Jv, Jo), v = jax.jacfwd(vectors, has_aux=True)(theta)  # (n, 6, p), (p,); v (n, 6)
     Jh = jax.vmap(jax.jacfwd(lambda x: cm.tilt.attitude_vector(x[:3], x[3:])[2]))(v)  # (n, 6)
     J = jnp.einsum("nk,nkp->np", Jh, Jv) + Jo
     return jnp.sqrt(jnp.sum((J @ cov) * J, axis=1))
